@@ -1,0 +1,1 @@
+"""Small numpy geometry helpers shared by the stages (rotations, rigid transforms, alignment)."""

@@ -1,0 +1,183 @@
+"""Rotation helpers (numpy).
+
+Conventions used everywhere in prago:
+
+* rotation matrices act on column vectors: ``x_b = R_b_from_a @ x_a``;
+* quaternions are Hamilton, scalar first ``[w, x, y, z]`` (as PoserNet and COLMAP's files), with
+  ``w >= 0`` after :func:`canonical_quat`. pycolmap's ``Rotation3d`` uses ``[x, y, z, w]``: the
+  conversion lives in :mod:`prago_cli.io.conventions`, nowhere else.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(3,) -> (3, 3) cross-product matrix, ``skew(a) @ b == cross(a, b)``."""
+    x, y, z = v
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Axis-angle vector(s) (..., 3) -> rotation matrices (..., 3, 3) (Rodrigues)."""
+    w = np.asarray(w, dtype=float)
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    small = theta < 1e-8
+    th = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(th)) / th**2)
+    eye = np.broadcast_to(np.eye(3), K.shape)
+    return eye + a * K + b * (K @ K)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> axis-angle vectors (..., 3), angle in [0, pi]."""
+    R = np.asarray(R, dtype=float)
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    cos = np.clip((tr - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    sin = np.sin(theta)
+    out = np.empty(R.shape[:-2] + (3,))
+    normal = sin > 1e-6
+    scale = np.where(normal, theta / (2.0 * np.where(normal, sin, 1.0)), 0.5)
+    out[...] = v * scale[..., None]
+    # Near pi the antisymmetric part vanishes: recover the axis from the symmetric part.
+    near_pi = (~normal) & (cos < 0)
+    if np.any(near_pi):
+        Rp = R[near_pi]
+        th = theta[near_pi]
+        B = (Rp + np.swapaxes(Rp, -1, -2)) / 2.0 - np.eye(3) * np.cos(th)[:, None, None]
+        B = B / (1.0 - np.cos(th))[:, None, None]
+        axes = np.empty((Rp.shape[0], 3))
+        for k in range(Rp.shape[0]):
+            d = np.diag(B[k])
+            c = int(np.argmax(d))
+            a = B[k][:, c] / np.sqrt(max(d[c], 1e-12))
+            # fix the sign with the (small) antisymmetric part when it is informative
+            vk = v[near_pi][k]
+            if np.dot(a, vk) < 0:
+                a = -a
+            axes[k] = a / np.linalg.norm(a)
+        out[near_pi] = axes * th[:, None]
+    return out
+
+
+def rotation_angle(R: np.ndarray) -> np.ndarray:
+    """Angle (radians) of rotation matrices (..., 3, 3)."""
+    tr = np.trace(np.asarray(R), axis1=-2, axis2=-1)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+def angle_between(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
+    """Geodesic distance (radians) between rotation matrices, broadcast over leading axes."""
+    return rotation_angle(np.swapaxes(R1, -1, -2) @ R2)
+
+
+def project_to_so3(M: np.ndarray) -> np.ndarray:
+    """Closest rotation (Frobenius) to each 3x3 matrix (..., 3, 3), via SVD with det correction."""
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.zeros(M.shape[:-2] + (3,))
+    D[..., 0] = 1.0
+    D[..., 1] = 1.0
+    D[..., 2] = d
+    return U @ (D[..., :, None] * Vt)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Quaternions ``[w, x, y, z]`` (..., 4), normalised first, -> rotation matrices (..., 3, 3)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> quaternions ``[w, x, y, z]`` with ``w >= 0`` (numerically stable)."""
+    R = np.asarray(R, dtype=float)
+    flat = R.reshape(-1, 3, 3)
+    out = np.empty((flat.shape[0], 4))
+    for k, M in enumerate(flat):
+        tr = np.trace(M)
+        if tr > 0:
+            s = 2.0 * np.sqrt(tr + 1.0)
+            q = [0.25 * s, (M[2, 1] - M[1, 2]) / s, (M[0, 2] - M[2, 0]) / s, (M[1, 0] - M[0, 1]) / s]
+        elif M[0, 0] > M[1, 1] and M[0, 0] > M[2, 2]:
+            s = 2.0 * np.sqrt(1.0 + M[0, 0] - M[1, 1] - M[2, 2])
+            q = [(M[2, 1] - M[1, 2]) / s, 0.25 * s, (M[0, 1] + M[1, 0]) / s, (M[0, 2] + M[2, 0]) / s]
+        elif M[1, 1] > M[2, 2]:
+            s = 2.0 * np.sqrt(1.0 + M[1, 1] - M[0, 0] - M[2, 2])
+            q = [(M[0, 2] - M[2, 0]) / s, (M[0, 1] + M[1, 0]) / s, 0.25 * s, (M[1, 2] + M[2, 1]) / s]
+        else:
+            s = 2.0 * np.sqrt(1.0 + M[2, 2] - M[0, 0] - M[1, 1])
+            q = [(M[1, 0] - M[0, 1]) / s, (M[0, 2] + M[2, 0]) / s, (M[1, 2] + M[2, 1]) / s, 0.25 * s]
+        out[k] = q
+    out = canonical_quat(out / np.linalg.norm(out, axis=-1, keepdims=True))
+    return out.reshape(R.shape[:-2] + (4,))
+
+
+def canonical_quat(q: np.ndarray) -> np.ndarray:
+    """Flip quaternions ``[w, x, y, z]`` to the ``w >= 0`` half of the double cover."""
+    q = np.array(q, dtype=float, copy=True)
+    neg = q[..., 0] < 0
+    q[neg] = -q[neg]
+    return q
+
+
+def quat_multiply(q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Hamilton product ``q * r`` for ``[w, x, y, z]`` quaternions (..., 4)."""
+    w1, x1, y1, z1 = np.moveaxis(np.asarray(q, float), -1, 0)
+    w2, x2, y2, z2 = np.moveaxis(np.asarray(r, float), -1, 0)
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        -1,
+    )
+
+
+def random_rotation(rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+    """Uniformly distributed rotation matrix (3, 3), or n of them (n, 3, 3)."""
+    m = 1 if n is None else n
+    q = rng.normal(size=(m, 4))
+    R = quat_to_matrix(q)
+    return R[0] if n is None else R
+
+
+def chordal_mean(Rs: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Weighted chordal L2 mean of rotations (k, 3, 3)."""
+    w = np.ones(len(Rs)) if weights is None else np.asarray(weights, float)
+    return project_to_so3(np.tensordot(w, Rs, axes=1))
+
+
+def geodesic_l1_mean(Rs: np.ndarray, weights: np.ndarray | None = None, iters: int = 50) -> np.ndarray:
+    """Robust (geodesic L1, Weiszfeld) mean of rotations (k, 3, 3), started at the chordal mean."""
+    w = np.ones(len(Rs)) if weights is None else np.asarray(weights, float)
+    R = chordal_mean(Rs, w)
+    for _ in range(iters):
+        v = so3_log(np.swapaxes(R, -1, -2)[None] @ Rs)  # residuals in the tangent space at R
+        d = np.linalg.norm(v, axis=-1)
+        inv = w / np.maximum(d, 1e-9)
+        step = (inv[:, None] * v).sum(0) / inv.sum()
+        R = R @ so3_exp(step)
+        if np.linalg.norm(step) < 1e-12:
+            break
+    return R

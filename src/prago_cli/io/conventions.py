@@ -1,0 +1,80 @@
+"""The one place where conventions change. Each function has a round-trip test in tests/io.
+
+Internal conventions of prago:
+
+* pixels: COLMAP's, the upper-left image corner is (0, 0) and the centre of the upper-left pixel is
+  (0.5, 0.5). Boxes in ``prago-boxes/1`` use the same corner origin. OpenCV keypoints put pixel centres
+  at integer coordinates, so they are shifted by +0.5 on the way in (as hloc does).
+* poses: ``cam_from_world`` (world-to-camera, COLMAP ``images.txt``), x right, y down, z forward
+  (OpenCV axes). Relative poses are ``cam2_from_cam1``.
+* quaternions: ``[w, x, y, z]``; pycolmap's ``Rotation3d`` wants ``[x, y, z, w]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from prago_cli.geometry.rigid import Rigid3
+
+# OpenCV puts the centre of the top-left pixel at (0, 0); COLMAP (and prago) at (0.5, 0.5).
+OPENCV_TO_COLMAP_PIXEL_SHIFT = 0.5
+
+
+def opencv_to_colmap_pixels(xy: np.ndarray) -> np.ndarray:
+    """OpenCV pixel coordinates (pixel centres at integers) -> COLMAP/prago (centres at +0.5)."""
+    return np.asarray(xy, dtype=np.float64) + OPENCV_TO_COLMAP_PIXEL_SHIFT
+
+
+def colmap_to_opencv_pixels(xy: np.ndarray) -> np.ndarray:
+    """COLMAP/prago pixel coordinates -> OpenCV's (inverse of :func:`opencv_to_colmap_pixels`)."""
+    return np.asarray(xy, dtype=np.float64) - OPENCV_TO_COLMAP_PIXEL_SHIFT
+
+
+def quat_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    """prago/COLMAP-file order ``[w, x, y, z]`` -> pycolmap/scipy order ``[x, y, z, w]``."""
+    q = np.asarray(q, dtype=np.float64)
+    return np.concatenate([q[..., 1:4], q[..., :1]], axis=-1)
+
+
+def quat_xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    """pycolmap/scipy order ``[x, y, z, w]`` -> prago/COLMAP-file order ``[w, x, y, z]``."""
+    q = np.asarray(q, dtype=np.float64)
+    return np.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
+
+
+def cam_from_world_to_world_from_cam(cam_from_world: Rigid3) -> Rigid3:
+    """w2c -> c2w (camera-to-world, the 7-Scenes / PoserNet ``camera_to_world`` convention)."""
+    return cam_from_world.inverse()
+
+
+def world_from_cam_to_cam_from_world(world_from_cam: Rigid3) -> Rigid3:
+    """c2w -> w2c (inverse of :func:`cam_from_world_to_world_from_cam`)."""
+    return world_from_cam.inverse()
+
+
+# OpenGL / nerfstudio / Blender cameras look down -z with y up: flip the y and z camera axes.
+OPENCV_TO_OPENGL_CAMERA_AXES = np.diag([1.0, -1.0, -1.0])
+
+
+def opencv_c2w_to_opengl_c2w(world_from_cam: np.ndarray) -> np.ndarray:
+    """4x4 camera-to-world with OpenCV camera axes -> the same camera with OpenGL axes."""
+    M = np.array(world_from_cam, dtype=np.float64, copy=True)
+    M[:3, :3] = M[:3, :3] @ OPENCV_TO_OPENGL_CAMERA_AXES
+    return M
+
+
+def opengl_c2w_to_opencv_c2w(world_from_cam: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`opencv_c2w_to_opengl_c2w` (the flip is its own inverse)."""
+    return opencv_c2w_to_opengl_c2w(world_from_cam)
+
+
+def rigid_to_pycolmap(pose: Rigid3):
+    """prago :class:`Rigid3` -> ``pycolmap.Rigid3d`` (through the rotation matrix: no quaternion order)."""
+    import pycolmap
+
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(pose.R, dtype=np.float64)), np.asarray(pose.t, dtype=np.float64))
+
+
+def rigid_from_pycolmap(rigid) -> Rigid3:
+    """``pycolmap.Rigid3d`` -> prago :class:`Rigid3`."""
+    return Rigid3(np.array(rigid.rotation.matrix(), dtype=np.float64), np.array(rigid.translation, dtype=np.float64))

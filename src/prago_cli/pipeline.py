@@ -1,0 +1,234 @@
+"""``prago run`` as a composition of the stages; returns data, writes nothing.
+
+images + boxes + intrinsics -> features -> matches -> box association and 5-point per pair ->
+view graph -> per connected component: rotation averaging -> BATA -> tracks and triangulation
+[-> bundle adjustment] -> :class:`~prago_cli.types.RunResult`.
+
+Progress is reported through ``progress(stage, done, total)``; nothing here prints.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from prago_cli import __version__
+from prago_cli.config import RunConfig
+from prago_cli.errors import InputError, NoReconstructionError
+from prago_cli.features import extract_features, match_all_pairs
+from prago_cli.geometry.rigid import Rigid3
+from prago_cli.io.boxes import load_boxes
+from prago_cli.io.cameras import resolve_cameras
+from prago_cli.io.images import list_images
+from prago_cli.rotation_averaging import average_rotations
+from prago_cli.translation_averaging import average_translations, edge_directions, refine_positions_with_points, weakly_constrained
+from prago_cli.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
+from prago_cli.two_view import estimate_all_pairs, normalise_keypoints
+from prago_cli.types import CameraSpec, ImageBoxes, ImageFeatures, ImageInfo, ModelResult, PairGeometry, RunResult
+from prago_cli.view_graph import build_view_graph, edge_arrays
+
+Progress = Callable[[str, int, int], None]
+
+
+def versions() -> dict[str, str]:
+    """Versions of prago and its dependencies (from package metadata: importing torch costs 1.4 s)."""
+    from importlib import metadata
+
+    out = {"prago": __version__}
+    for dist in ("numpy", "scipy", "opencv-contrib-python-headless", "pycolmap", "torch", "click", "rich"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+class _Timer:
+    def __init__(self, progress: Progress | None):
+        self.timings: dict[str, float] = {}
+        self.progress = progress
+
+    def stage(self, name: str):
+        timer = self
+
+        class _Ctx:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+                if timer.progress:
+                    timer.progress(name, 0, 0)
+
+            def __exit__(self, *exc):
+                timer.timings[name] = timer.timings.get(name, 0.0) + time.perf_counter() - self.t0
+
+        return _Ctx()
+
+
+def reconstruct_component(
+    component: list[int],
+    edges: list[tuple[int, int]],
+    pairs: dict[tuple[int, int], PairGeometry],
+    matches: dict[tuple[int, int], np.ndarray],
+    cameras: list[CameraSpec],
+    features: list[ImageFeatures],
+    normalised: list[np.ndarray],
+    cfg: RunConfig,
+    timer: _Timer,
+) -> ModelResult:
+    """Rotation averaging, BATA and triangulation of one connected component (global image indices)."""
+    idx, R_rel, t_rel, w = edge_arrays(component, edges, pairs)
+    n = len(component)
+    comp = set(component)
+    local = {g: k for k, g in enumerate(component)}
+    with timer.stage("rotation_averaging"):
+        R_abs = average_rotations(n, idx, R_rel, w, cfg.rotation, seed=cfg.seed)
+    with timer.stage("translation_averaging"):
+        # BATA takes every candidate edge of the component (its robust weights handle the weak ones):
+        # a spanning tree with few cycles fixes rotations but leaves translations floppy.
+        cand = sorted(p for p, g in pairs.items() if g.status == "ok" and p[0] in comp and p[1] in comp)
+        t_idx, _, t_t, t_w = edge_arrays(component, cand, pairs)
+        v = edge_directions(R_abs, t_idx, t_t)
+        centres = average_translations(n, t_idx, v, t_w, cfg.translation, seed=cfg.seed)
+        positioned_with_points = False
+        if cfg.positioning.enabled and n > 2:
+            cand_tracks, _ = build_tracks([len(f) for f in features], {p: pairs[p].inlier_matches for p in cand})
+            local_tracks = [np.stack([[local[int(a)] for a in t[:, 0]], t[:, 1]], 1) for t in cand_tracks]
+            bearings = []
+            for g in component:
+                x = np.c_[normalised[g], np.ones(len(normalised[g]))]
+                bearings.append(x / np.linalg.norm(x, axis=1, keepdims=True))
+            refined = refine_positions_with_points(R_abs, centres, local_tracks, bearings, t_idx, v, cfg.positioning)
+            if refined is not None:
+                centres, positioned_with_points = refined, True
+    cam_from_world = {g: Rigid3(R_abs[k], -R_abs[k] @ centres[k]) for k, g in enumerate(component)}
+    with timer.stage("triangulation"):
+        if cfg.triangulation.reverify_all_pairs:
+            focals = [c.mean_focal for c in cameras]
+            inside = {p: m for p, m in matches.items() if p[0] in comp and p[1] in comp}
+            track_matches = verify_matches_with_poses(inside, normalised, cam_from_world, focals, cfg.triangulation.max_epipolar_error_px)
+            for e in edges:  # the 5-point inliers of the edges always take part
+                if e[0] in comp and e[1] in comp:
+                    track_matches[e] = np.unique(np.concatenate([track_matches.get(e, np.zeros((0, 2), np.int64)), pairs[e].inlier_matches]), axis=0)
+        else:
+            track_matches = {e: pairs[e].inlier_matches for e in edges if e[0] in comp and e[1] in comp}
+        tracks, ambiguous = build_tracks([len(f) for f in features], track_matches)
+        xyz, kept, errors = triangulate_tracks(tracks, cameras, [f.keypoints for f in features], normalised, cam_from_world, cfg.triangulation)
+    rgb = np.array([features[int(t[0, 0])].colors[int(t[0, 1])] for t in kept], dtype=np.uint8).reshape(-1, 3)
+    stats = {
+        "num_images": n,
+        "num_edges": int(len(idx)),
+        "weakly_constrained_images": [component[k] for k in weakly_constrained(n, t_idx)],
+        "positioned_with_points": positioned_with_points,
+        "num_tracks": len(tracks),
+        "num_ambiguous_tracks": int(ambiguous),
+        "num_points3D": int(len(xyz)),
+        "mean_track_length": float(np.mean([len(t) for t in kept])) if kept else 0.0,
+        "mean_reprojection_error_px": float(np.mean(errors)) if len(errors) else 0.0,
+    }
+    return ModelResult(
+        image_ids=sorted(component), cam_from_world=cam_from_world, points_xyz=xyz, points_rgb=rgb,
+        points_error=errors, tracks=kept, edges=[e for e in edges if e[0] in comp], stats=stats,
+    )
+
+
+def run(
+    images_dir: Path,
+    boxes_path: Path,
+    cfg: RunConfig = RunConfig(),
+    progress: Progress | None = None,
+) -> RunResult:
+    """Reconstruct one COLMAP model per connected component of the view graph.
+
+    Raises:
+        InputError: bad images folder, boxes file or intrinsics (exit code 3).
+        NoReconstructionError: valid inputs, but no component of two or more images (exit code 5).
+    """
+    timer = _Timer(progress)
+    warnings: list[str] = []
+    t_start = time.perf_counter()
+    with timer.stage("inputs"):
+        images = list_images(Path(images_dir))
+        boxes_by_index, box_warnings = load_boxes(Path(boxes_path), images, cfg.boxes)
+        warnings += box_warnings
+        cameras, cam_warnings = resolve_cameras(images, cfg.cameras)
+        warnings += cam_warnings
+    left_out: dict[str, str] = {}
+    boxes: list[ImageBoxes] = []
+    active: list[int] = []
+    for k, im in enumerate(images):
+        b = boxes_by_index.get(k)
+        if b is None:
+            left_out[im.name] = "not in the boxes file"
+            boxes.append(ImageBoxes.empty())
+        elif len(b) == 0:
+            left_out[im.name] = "no boxes"
+            boxes.append(b)
+        else:
+            boxes.append(b)
+            active.append(k)
+    if len(active) < 2:
+        raise InputError(
+            f"only {len(active)} of {len(images)} images have boxes; prago needs at least 2", path=boxes_path
+        )
+    with timer.stage("features"):
+        feats_active = extract_features([images[k] for k in active], cfg.features, progress=progress)
+    empty = ImageFeatures(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.uint8))
+    features = [empty] * len(images)
+    for k, f in zip(active, feats_active):
+        features[k] = f
+    with timer.stage("matching"):
+        pair_list = [(a, b) for ai, a in enumerate(active) for b in active[ai + 1 :]]
+        matches = match_all_pairs(features, cfg.matching, pairs=pair_list, progress=progress)
+    with timer.stage("two_view"):
+        pairs = estimate_all_pairs(cameras, features, matches, boxes, cfg.two_view, cfg.box_association, cfg.num_threads, cfg.seed, progress)
+    with timer.stage("view_graph"):
+        graph = build_view_graph(len(images), pairs, cfg.view_graph, active=active)
+        for k, reason in graph.left_out.items():
+            left_out[images[k].name] = reason
+    counts = _counts(images, active, features, matches, pairs, graph)
+    if not graph.components:
+        raise NoReconstructionError(
+            "the view graph has no edge: no image pair has "
+            f"{cfg.box_association.min_box_matches}+ matched boxes and {cfg.two_view.min_inliers}+ 5-point inliers "
+            f"({counts['num_pairs_with_box_matches']} of {counts['num_pairs']} pairs had enough matched boxes, "
+            f"{counts['num_candidate_edges']} passed the 5-point check)",
+            path=images_dir, stats=counts,
+        )
+    normalised = [normalise_keypoints(cameras[k], features[k].keypoints) if k in set(active) else np.zeros((0, 2)) for k in range(len(images))]
+    models: list[ModelResult] = []
+    for comp in graph.components:
+        models.append(reconstruct_component(comp, graph.edges, pairs, matches, cameras, features, normalised, cfg, timer))
+    if cfg.bundle_adjust.enabled:
+        from prago_cli.bundle_adjustment import bundle_adjust_model
+
+        with timer.stage("bundle_adjustment"):
+            adjusted = []
+            for m in models:
+                m, cameras = bundle_adjust_model(m, images, cameras, features, cfg.bundle_adjust)
+                adjusted.append(m)
+            models = adjusted
+    models.sort(key=lambda m: (-len(m.image_ids), m.image_ids[0]))
+    counts["num_models"] = len(models)
+    counts["num_registered_images"] = int(sum(len(m.image_ids) for m in models))
+    timer.timings["total"] = time.perf_counter() - t_start
+    return RunResult(
+        images=images, cameras=cameras, features=features, pairs=pairs, models=models, left_out=left_out,
+        stats=counts, timings=timer.timings, config=cfg.to_dict(), warnings=warnings,
+    )
+
+
+def _counts(images: list[ImageInfo], active: list[int], features, matches, pairs, graph) -> dict:
+    return {
+        "num_images": len(images),
+        "num_images_with_boxes": len(active),
+        "num_keypoints_mean": float(np.mean([len(features[k]) for k in active])) if active else 0.0,
+        "num_pairs": len(matches),
+        "num_pairs_with_box_matches": int(sum(1 for g in pairs.values() if g.status != "few_boxes")),
+        "num_candidate_edges": int(sum(1 for g in pairs.values() if g.status == "ok")),
+        "num_edges": len(graph.edges),
+        "num_weak_edges": len(graph.weak_edges),
+        "num_components": len(graph.components),
+        "pair_status": {s: int(sum(1 for g in pairs.values() if g.status == s)) for s in sorted({g.status for g in pairs.values()})},
+    }

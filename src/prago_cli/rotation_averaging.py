@@ -1,0 +1,190 @@
+"""Stage 5: rotation averaging (classical paths).
+
+``irls``: robust averaging after Chatterjee & Govindu, as GLOMAP does it: a maximum spanning tree
+(weighted by edge support) gives the start, a few L1 steps then iteratively reweighted least squares
+with the Geman-McClure weight ``sigma^2 / (e^2 + sigma^2)^2`` refine it. Each step linearises
+``R_j^T R_ij R_i = exp(omega_ij)`` around the current ``cam_from_world`` rotations; the update
+``R_i <- R_i exp(delta_i)`` (world-side perturbation) gives ``delta_j - delta_i = omega_ij``, so the
+normal equations are a weighted graph Laplacian, the same for each of the three axes, with one
+reference camera held fixed for the gauge. Edge weights multiply the robust weights (the inlier
+count by default: well-supported edges are the accurate ones).
+
+``glomap``: COLMAP's GLOMAP averager through ``pycolmap.run_rotation_averaging``.
+
+Entry point: :func:`average_rotations`. Edges are ``(i, j)`` with the rotation of ``cam_j_from_cam_i``
+(``R_ij = R_j R_i^T`` for ``cam_from_world`` rotations ``R_i``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse.csgraph import minimum_spanning_tree, breadth_first_order
+
+from prago_cli.geometry.rotations import so3_exp, so3_log
+
+
+@dataclass(frozen=True)
+class RotationAveragingConfig:
+    method: str = "irls"  # irls | glomap  (prago: the learned averager, see networks)
+    l1_iters: int = 5  # outer L1 steps (each solved by reweighting)
+    irls_iters: int = 100  # Geman-McClure IRLS steps
+    sigma_deg: float = 5.0  # Geman-McClure scale
+    weight_by_support: bool = True  # multiply robust weights by the edge weights (inlier counts)
+    tol_rad: float = 1e-7  # stop when the largest update is below this
+
+
+def _laplacian_solve(n: int, edges: np.ndarray, w: np.ndarray, rhs_edge: np.ndarray, ref: int) -> np.ndarray:
+    """Solve ``min sum_e w_e |x_j - x_i - r_e|^2`` with ``x_ref = 0``; edges (E, 2), r (E, 3) -> x (n, 3)."""
+    i, j = edges[:, 0], edges[:, 1]
+    L = np.zeros((n, n))
+    np.add.at(L, (i, i), w)
+    np.add.at(L, (j, j), w)
+    np.add.at(L, (i, j), -w)
+    np.add.at(L, (j, i), -w)
+    b = np.zeros((n, 3))
+    np.add.at(b, j, w[:, None] * rhs_edge)
+    np.add.at(b, i, -w[:, None] * rhs_edge)
+    keep = np.arange(n) != ref
+    x = np.zeros((n, 3))
+    Lr = L[np.ix_(keep, keep)] + 1e-12 * np.eye(n - 1)
+    x[keep] = np.linalg.solve(Lr, b[keep])
+    return x
+
+
+def spanning_tree_init(n: int, edges: np.ndarray, rel: np.ndarray, weights: np.ndarray, root: int) -> np.ndarray:
+    """Chain relative rotations along the maximum-weight spanning tree from ``root`` (R_root = I)."""
+    W = np.zeros((n, n))
+    # minimum spanning tree of (max - w + 1) is a maximum spanning tree of w (all entries stay > 0)
+    cost = weights.max() - weights + 1.0
+    for (a, b), c in zip(edges, cost):
+        if W[a, b] == 0 or c < W[a, b]:
+            W[a, b] = W[b, a] = c
+    tree = minimum_spanning_tree(W).toarray()
+    tree = np.maximum(tree, tree.T) > 0
+    order, pred = breadth_first_order(tree, root, directed=False, return_predecessors=True)
+    lookup = {(int(a), int(b)): k for k, (a, b) in enumerate(edges)}
+    R = np.tile(np.eye(3), (n, 1, 1))
+    for v in order[1:]:
+        u = int(pred[v])
+        if (u, int(v)) in lookup:  # R_v = R_uv R_u
+            R[v] = rel[lookup[(u, int(v))]] @ R[u]
+        else:  # edge stored as (v, u): R_u = R_vu R_v
+            R[v] = rel[lookup[(int(v), u)]].T @ R[u]
+    return R
+
+
+def residuals(R: np.ndarray, edges: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    """(E, 3) tangent residuals ``log(R_j^T R_ij R_i)``."""
+    i, j = edges[:, 0], edges[:, 1]
+    return so3_log(np.swapaxes(R[j], -1, -2) @ rel @ R[i])
+
+
+def robust_cost(R: np.ndarray, edges: np.ndarray, rel: np.ndarray, weights: np.ndarray, sigma_deg: float = 5.0) -> float:
+    """Weighted Geman-McClure cost of a solution (used to compare starts)."""
+    e2 = (residuals(R, edges, rel) ** 2).sum(1)
+    s2 = np.deg2rad(sigma_deg) ** 2
+    return float(np.sum(weights * e2 / (e2 + s2)))
+
+
+def irls_rotation_averaging(
+    n: int,
+    edges: np.ndarray,
+    rel: np.ndarray,
+    weights: np.ndarray | None = None,
+    cfg: RotationAveragingConfig = RotationAveragingConfig(),
+    init: np.ndarray | None = None,
+) -> np.ndarray:
+    """Robust L1 + IRLS averaging on a connected graph; returns (n, 3, 3) ``cam_from_world`` rotations."""
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    rel = np.asarray(rel, dtype=np.float64).reshape(-1, 3, 3)
+    w_edge = np.ones(len(edges)) if weights is None or not cfg.weight_by_support else np.asarray(weights, float)
+    w_edge = w_edge / w_edge.mean()
+    degree = np.bincount(edges.ravel(), weights=np.r_[w_edge, w_edge], minlength=n)
+    ref = int(np.argmax(degree))
+    R = spanning_tree_init(n, edges, rel, w_edge, ref) if init is None else np.array(init, dtype=np.float64)
+    # L1: each outer step reweights the linearised problem towards least absolute deviations
+    for _ in range(cfg.l1_iters):
+        omega = residuals(R, edges, rel)
+        delta = np.zeros((n, 3))
+        for _ in range(20):
+            r = np.linalg.norm(omega - (delta[edges[:, 1]] - delta[edges[:, 0]]), axis=1)
+            delta = _laplacian_solve(n, edges, w_edge / np.maximum(r, 1e-4), omega, ref)
+        R = R @ so3_exp(delta)
+        if np.abs(delta).max() < cfg.tol_rad:
+            break
+    s2 = np.deg2rad(cfg.sigma_deg) ** 2
+    for _ in range(cfg.irls_iters):
+        omega = residuals(R, edges, rel)
+        e2 = (omega**2).sum(1)
+        w = w_edge * s2 / (e2 + s2) ** 2 * s2  # Geman-McClure weight, scaled to 1 at e = 0
+        delta = _laplacian_solve(n, edges, w, omega, ref)
+        R = R @ so3_exp(delta)
+        if np.abs(delta).max() < cfg.tol_rad:
+            break
+    return R
+
+
+def glomap_rotation_averaging(
+    n: int, edges: np.ndarray, rel: np.ndarray, weights: np.ndarray | None = None, seed: int = 0
+) -> np.ndarray | None:
+    """GLOMAP's rotation averager (``pycolmap.run_rotation_averaging``); None if it fails."""
+    import pycolmap
+
+    from prago_cli.io.conventions import rigid_from_pycolmap
+
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", 500.0, 640, 480)
+    rec.add_camera_with_trivial_rig(cam)
+    for k in range(n):
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{k}", camera_id=1, image_id=k + 1), pycolmap.Rigid3d())
+    for k in range(n):
+        rec.deregister_frame(rec.image(k + 1).frame_id)
+    pg = pycolmap.PoseGraph()
+    for e, (a, b) in enumerate(edges):
+        edge = pycolmap.PoseGraphEdge(pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(rel[e], float)), np.zeros(3)))
+        if weights is not None:
+            edge.num_matches = int(max(1, round(float(weights[e]))))
+        pg.add_edge(int(a) + 1, int(b) + 1, edge)
+    pycolmap.set_random_seed(int(seed))
+    ok = pycolmap.run_rotation_averaging(pycolmap.RotationEstimatorOptions(), pg, rec, [])
+    if not ok:
+        return None
+    R = np.tile(np.eye(3), (n, 1, 1))
+    for k in range(n):
+        img = rec.image(k + 1)
+        if not img.has_pose:
+            return None
+        R[k] = rigid_from_pycolmap(img.cam_from_world()).R
+    return R
+
+
+def average_rotations(
+    n: int,
+    edges: np.ndarray,
+    rel: np.ndarray,
+    weights: np.ndarray | None = None,
+    cfg: RotationAveragingConfig = RotationAveragingConfig(),
+    seed: int = 0,
+) -> np.ndarray:
+    """Average relative rotations on a connected graph of ``n`` cameras.
+
+    Args:
+        edges: (E, 2) camera indices ``(i, j)``.
+        rel: (E, 3, 3) rotations of ``cam_j_from_cam_i``.
+        weights: (E,) edge support (inlier counts); None for uniform.
+
+    Returns:
+        (n, 3, 3) ``cam_from_world`` rotations, gauge fixed by the best-connected camera.
+    """
+    if n == 1:
+        return np.eye(3)[None]
+    if cfg.method == "glomap":
+        R = glomap_rotation_averaging(n, edges, rel, weights, seed)
+        if R is not None:
+            return R
+        # GLOMAP can refuse tiny graphs; the robust IRLS path always answers
+    elif cfg.method != "irls":
+        raise ValueError(f"unknown rotation averaging method {cfg.method!r} (irls | glomap)")
+    return irls_rotation_averaging(n, edges, rel, weights, cfg)

@@ -1,0 +1,185 @@
+"""Stage 7: tracks and multi-view triangulation.
+
+Tracks are the connected components of the pairwise matches (union-find over ``(image, keypoint)``);
+a track that holds two keypoints of one image is ambiguous and is dropped. With the global poses
+known, the putative matches of *every* pair inside a model (edges or not) can first be re-verified
+against the epipolar geometry of those poses, which lengthens tracks the way a global mapper's track
+establishment does. Each track is triangulated by the multi-view DLT on undistorted, normalised
+coordinates; observations behind a camera or with a reprojection error above the threshold are
+removed one at a time (worst first) and the point re-triangulated; a point needs a triangulation
+angle of at least ``min_tri_angle_deg`` and ``min_track_length`` observations.
+
+Entry points: :func:`verify_matches_with_poses`, :func:`build_tracks`, :func:`triangulate_tracks`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from prago_cli.geometry.rigid import Rigid3
+from prago_cli.geometry.rotations import skew
+from prago_cli.types import CameraSpec
+
+
+@dataclass(frozen=True)
+class TriangulationConfig:
+    max_reproj_error_px: float = 4.0  # observations reprojecting further are removed
+    min_tri_angle_deg: float = 1.5  # the widest pair of rays of a point must exceed this
+    min_track_length: int = 2
+    reverify_all_pairs: bool = True  # re-verify putative matches of all pairs with the global poses
+    max_epipolar_error_px: float = 2.0  # Sampson distance for re-verified matches
+
+
+def sampson_error_px(
+    x1: np.ndarray, x2: np.ndarray, cam2_from_cam1: Rigid3, focal: float
+) -> np.ndarray:
+    """Sampson distance (pixels, through ``focal``) of normalised correspondences (N, 2) under a pose."""
+    t = cam2_from_cam1.t / max(np.linalg.norm(cam2_from_cam1.t), 1e-12)
+    E = skew(t) @ cam2_from_cam1.R
+    h1 = np.c_[x1, np.ones(len(x1))]
+    h2 = np.c_[x2, np.ones(len(x2))]
+    Ex1 = h1 @ E.T
+    Etx2 = h2 @ E
+    num = (h2 * Ex1).sum(1) ** 2
+    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300)) * focal
+
+
+def verify_matches_with_poses(
+    matches: dict[tuple[int, int], np.ndarray],
+    normalised: list[np.ndarray],
+    cam_from_world: dict[int, Rigid3],
+    focals: list[float],
+    max_error_px: float,
+) -> dict[tuple[int, int], np.ndarray]:
+    """Keep, for each pair of posed images, the putative matches consistent with the global poses."""
+    out: dict[tuple[int, int], np.ndarray] = {}
+    for (i, j), m in matches.items():
+        if i not in cam_from_world or j not in cam_from_world or len(m) == 0:
+            continue
+        rel = cam_from_world[j] * cam_from_world[i].inverse()
+        if np.linalg.norm(rel.t) < 1e-9:
+            continue
+        err = sampson_error_px(normalised[i][m[:, 0]], normalised[j][m[:, 1]], rel, 0.5 * (focals[i] + focals[j]))
+        keep = m[err < max_error_px]
+        if len(keep):
+            out[(i, j)] = keep
+    return out
+
+
+def build_tracks(num_keypoints: list[int], pair_matches: dict[tuple[int, int], np.ndarray]) -> tuple[list[np.ndarray], int]:
+    """Connected components of the match graph over all keypoints.
+
+    Returns (tracks as (L, 2) int arrays of (image, keypoint) sorted by image, number of tracks dropped
+    because they hold two keypoints of one image).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    offsets = np.r_[0, np.cumsum(num_keypoints)].astype(np.int64)
+    total = int(offsets[-1])
+    if not pair_matches or total == 0:
+        return [], 0
+    a = np.concatenate([m[:, 0] + offsets[i] for (i, j), m in sorted(pair_matches.items())])
+    b = np.concatenate([m[:, 1] + offsets[j] for (i, j), m in sorted(pair_matches.items())])
+    graph = coo_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(total, total))
+    _, labels = connected_components(graph, directed=False)
+    used = np.unique(np.r_[a, b])
+    lab = labels[used]
+    order = np.lexsort((used, lab))
+    used, lab = used[order], lab[order]
+    image_of = np.searchsorted(offsets, used, side="right") - 1
+    kp_of = used - offsets[image_of]
+    tracks: list[np.ndarray] = []
+    dropped = 0
+    for idx in np.split(np.arange(len(used)), np.flatnonzero(np.diff(lab)) + 1):
+        if len(idx) < 2:
+            continue
+        imgs = image_of[idx]
+        if len(np.unique(imgs)) != len(imgs):
+            dropped += 1
+            continue
+        tracks.append(np.stack([imgs, kp_of[idx]], 1).astype(np.int64))
+    return tracks, dropped
+
+
+def _dlt(P: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Batched multi-view DLT. P: (T, L, 3, 4) projection matrices, x: (T, L, 2) normalised -> (T, 3)."""
+    A = np.concatenate([x[..., 0:1] * P[..., 2, :] - P[..., 0, :], x[..., 1:2] * P[..., 2, :] - P[..., 1, :]], axis=1)
+    _, _, Vt = np.linalg.svd(A)
+    X = Vt[:, -1, :]
+    w = X[:, 3:4]
+    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    return X[:, :3] / w
+
+
+def triangulate_tracks(
+    tracks: list[np.ndarray],
+    cameras: list[CameraSpec],
+    keypoints: list[np.ndarray],
+    normalised: list[np.ndarray],
+    cam_from_world: dict[int, Rigid3],
+    cfg: TriangulationConfig = TriangulationConfig(),
+) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """Triangulate and filter tracks.
+
+    Args:
+        tracks: (L, 2) arrays of (image index, keypoint index).
+        keypoints: per image (N, 2) prago pixels; normalised: per image (N, 2) undistorted normalised coordinates.
+        cam_from_world: poses of the images (tracks through other images lose those observations).
+
+    Returns:
+        (points (P, 3), tracks (P arrays (L, 2)), mean reprojection errors (P,) in pixels).
+    """
+    pycams = {k: cameras[k].to_pycolmap() for k in cam_from_world}
+    P_of = {k: np.hstack([p.R, p.t[:, None]]) for k, p in cam_from_world.items()}
+    centre_of = {k: p.centre() for k, p in cam_from_world.items()}
+    cos_min = np.cos(np.deg2rad(cfg.min_tri_angle_deg))
+    pts: list[np.ndarray] = []
+    kept: list[np.ndarray] = []
+    errs: list[float] = []
+    pending = [t[np.isin(t[:, 0], list(cam_from_world))] for t in tracks]
+    for _round in range(4):
+        pending = [t for t in pending if len(t) >= max(2, cfg.min_track_length)]
+        if not pending:
+            break
+        retry: list[np.ndarray] = []
+        by_len: dict[int, list[np.ndarray]] = {}
+        for t in pending:
+            by_len.setdefault(len(t), []).append(t)
+        for L, group in by_len.items():
+            G = np.stack(group)  # (T, L, 2)
+            P = np.stack([[P_of[int(k)] for k in tr[:, 0]] for tr in G])  # (T, L, 3, 4)
+            x = np.stack([[normalised[int(k)][int(q)] for k, q in tr] for tr in G])  # (T, L, 2)
+            X = _dlt(P, x)
+            Xc = np.einsum("tlij,tj->tli", P[..., :3], X) + P[..., 3]  # (T, L, 3) camera coordinates
+            depth = Xc[..., 2]
+            err = np.full(depth.shape, np.inf)
+            for li in range(L):
+                for k in np.unique(G[:, li, 0]):
+                    sel = G[:, li, 0] == k
+                    ok = sel & (depth[:, li] > 1e-9)
+                    if ok.any():
+                        uv = np.asarray(pycams[int(k)].img_from_cam(Xc[ok, li]))
+                        err[ok, li] = np.linalg.norm(uv - keypoints[int(k)][G[ok, li, 1]], axis=1)
+            for t_idx in range(len(G)):
+                e = err[t_idx]
+                bad = ~(e <= cfg.max_reproj_error_px)
+                if bad.any():
+                    worst = int(np.argmax(np.where(np.isfinite(e), e, 1e300)))
+                    retry.append(np.delete(G[t_idx], worst, axis=0))
+                    continue
+                rays = X[t_idx][None] - np.stack([centre_of[int(k)] for k in G[t_idx, :, 0]])
+                rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+                cosines = rays @ rays.T
+                if cosines.min() > cos_min:
+                    continue
+                pts.append(X[t_idx])
+                kept.append(G[t_idx])
+                errs.append(float(e.mean()))
+        pending = retry
+    if not pts:
+        return np.zeros((0, 3)), [], np.zeros(0)
+    return np.array(pts), kept, np.array(errs)

@@ -1,0 +1,160 @@
+"""Typed containers that flow between the stages.
+
+Frames and units, once for the whole package:
+
+* Images are indexed ``0..n-1`` in the sorted order of their names; an image's *name* is its path
+  relative to the image folder with ``/`` separators (COLMAP's ``NAME``).
+* Pixel coordinates (keypoints, boxes) use COLMAP's origin: the upper-left corner of the image is
+  (0, 0), the centre of the upper-left pixel is (0.5, 0.5) (see :mod:`prago_cli.io.conventions`).
+* ``cam_from_world`` maps world points into a camera (x right, y down, z forward);
+  ``cam2_from_cam1`` of an edge ``(i, j)`` maps camera-i coordinates into camera j, ``x_j = R x_i + t``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from prago_cli.geometry.rigid import Rigid3
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    """One input image."""
+
+    name: str  # path relative to the image folder, '/'-separated (COLMAP NAME)
+    path: Path  # absolute path on disk
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """Intrinsics in COLMAP's model names, parameter order and pixel convention."""
+
+    model: str  # COLMAP model name, e.g. "PINHOLE"
+    width: int
+    height: int
+    params: tuple[float, ...]
+    source: str = "user"  # "user" | "file" | "exif" | "default": where the intrinsics came from
+
+    @property
+    def known(self) -> bool:
+        """True when the intrinsics were given or read from EXIF (COLMAP's ``prior_focal_length``)."""
+        return self.source in ("user", "file", "exif")
+
+    def to_pycolmap(self, camera_id: int = 1):
+        import pycolmap
+
+        return pycolmap.Camera(
+            model=self.model, width=int(self.width), height=int(self.height),
+            params=np.asarray(self.params, dtype=np.float64), camera_id=int(camera_id),
+        )
+
+    @property
+    def mean_focal(self) -> float:
+        import pycolmap
+
+        cam = self.to_pycolmap()
+        idx = list(cam.focal_length_idxs())
+        return float(np.mean([self.params[k] for k in idx]))
+
+
+@dataclass
+class ImageBoxes:
+    """Objectness boxes of one image, ``[x_min, y_min, x_max, y_max]`` in prago pixels."""
+
+    xyxy: np.ndarray  # (K, 4) float64
+    scores: np.ndarray  # (K,) float64, 1.0 where the file gave none
+    labels: list[str | None] = field(default_factory=list)  # (K,)
+    instances: list[str | None] = field(default_factory=list)  # (K,) declared instance ids, or None
+
+    def __len__(self) -> int:
+        return int(self.xyxy.shape[0])
+
+    @staticmethod
+    def empty() -> "ImageBoxes":
+        return ImageBoxes(np.zeros((0, 4)), np.zeros(0), [], [])
+
+
+@dataclass
+class ImageFeatures:
+    """Local features of one image."""
+
+    keypoints: np.ndarray  # (N, 2) float64, prago pixels
+    descriptors: np.ndarray  # (N, 128) float32, RootSIFT, unit L2 norm
+    scales: np.ndarray  # (N,) float32, SIFT scale (pixels of the original image)
+    orientations: np.ndarray  # (N,) float32, radians
+    colors: np.ndarray  # (N, 3) uint8, RGB at the keypoint
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+@dataclass
+class BoxMatches:
+    """Matched boxes of an image pair ``(i, j)``."""
+
+    pairs: np.ndarray  # (L, 2) int: box index in image i, box index in image j
+    support: np.ndarray  # (L,) int: feature matches inside both boxes (0 for declared instances)
+    source: str = "features"  # "features" | "instances"
+
+    def __len__(self) -> int:
+        return int(self.pairs.shape[0])
+
+    @staticmethod
+    def empty(source: str = "features") -> "BoxMatches":
+        return BoxMatches(np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64), source)
+
+
+@dataclass
+class PairGeometry:
+    """Two-view result of an image pair ``(i, j)``, ``i < j``."""
+
+    i: int
+    j: int
+    num_matches: int  # putative feature matches
+    box_matches: BoxMatches
+    status: str  # "ok" or why the pair is not an edge ("few_matches", "few_boxes", "ransac_failed", ...)
+    cam2_from_cam1: Rigid3 | None = None  # camera i -> camera j, unit translation
+    E: np.ndarray | None = None  # (3, 3) essential matrix in normalised coordinates
+    inlier_matches: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))  # (P, 2) kp idx
+    num_used: int = 0  # matches given to the solver (inside matched boxes, or all)
+    num_inliers: int = 0  # inliers of the essential matrix that pass the cheirality check
+    median_tri_angle_deg: float = 0.0  # median triangulation angle of the inliers
+
+    @property
+    def pair(self) -> tuple[int, int]:
+        return (self.i, self.j)
+
+
+@dataclass
+class ModelResult:
+    """One reconstructed connected component."""
+
+    image_ids: list[int]  # image indices, sorted
+    cam_from_world: dict[int, Rigid3]  # per image index
+    points_xyz: np.ndarray  # (P, 3)
+    points_rgb: np.ndarray  # (P, 3) uint8
+    points_error: np.ndarray  # (P,) mean reprojection error, pixels
+    tracks: list[np.ndarray]  # P arrays of shape (L, 2): (image index, keypoint index)
+    edges: list[tuple[int, int]]  # view-graph edges used
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class RunResult:
+    """Everything ``pipeline.run`` produces; the CLI renders it and ``io`` writes it."""
+
+    images: list[ImageInfo]
+    cameras: list[CameraSpec]
+    features: list[ImageFeatures]
+    pairs: dict[tuple[int, int], PairGeometry]
+    models: list[ModelResult]  # largest first
+    left_out: dict[str, str]  # image name -> reason
+    stats: dict
+    timings: dict[str, float]
+    config: dict
+    warnings: list[str] = field(default_factory=list)

@@ -1,0 +1,113 @@
+"""Stage 4: the view graph: which estimated pairs become edges, and its connected components.
+
+A pair is a *candidate* when its boxes match (at least ``min_box_matches``) and its 5-point estimate
+has at least ``TwoViewConfig.min_inliers`` cheirality inliers (``PairGeometry.status == "ok"``).
+Weakly supported pairs are often wrong by tens of degrees (repeated structure, short baselines), so
+the graph is built in two tiers: every candidate with at least ``strong_min_inliers`` inliers, then,
+strongest first, the weaker candidates that join two components of the graph so far (as Kruskal's
+algorithm would): they attach cameras that no strong edge reaches without letting weak edges vote
+where strong ones already decide. ``strong_min_inliers = 0`` keeps every candidate.
+
+Entry point: :func:`build_view_graph`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from prago_cli.types import PairGeometry
+
+
+@dataclass(frozen=True)
+class ViewGraphConfig:
+    strong_min_inliers: int = 30  # candidates with this many inliers are always edges
+    bridge_weak_edges: bool = True  # weaker candidates join components (strongest first)
+    min_component_size: int = 2  # smaller components are not reconstructed
+
+
+@dataclass
+class ViewGraph:
+    """Selected edges and the components to reconstruct (largest first)."""
+
+    edges: list[tuple[int, int]]
+    components: list[list[int]]  # image indices, sorted, largest component first
+    weak_edges: list[tuple[int, int]] = field(default_factory=list)  # bridging edges below the strong tier
+    left_out: dict[int, str] = field(default_factory=dict)  # image index -> reason
+
+
+def _components(n: int, edges: list[tuple[int, int]]) -> list[list[int]]:
+    parent = list(range(n))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for i, j in edges:
+        ri, rj = find(i), find(j)
+        if ri != rj:
+            parent[max(ri, rj)] = min(ri, rj)
+    groups: dict[int, list[int]] = {}
+    for k in range(n):
+        groups.setdefault(find(k), []).append(k)
+    return sorted(groups.values(), key=lambda g: (-len(g), g[0]))
+
+
+def build_view_graph(
+    n: int, pairs: dict[tuple[int, int], PairGeometry], cfg: ViewGraphConfig = ViewGraphConfig(),
+    active: list[int] | None = None,
+) -> ViewGraph:
+    """Select edges and split into components; ``active`` lists the images that took part (default all)."""
+    active_set = set(range(n)) if active is None else set(active)
+    cands = [g for g in pairs.values() if g.status == "ok" and g.i in active_set and g.j in active_set]
+    strong = [g for g in cands if g.num_inliers >= cfg.strong_min_inliers]
+    weak = sorted((g for g in cands if g.num_inliers < cfg.strong_min_inliers), key=lambda g: (-g.num_inliers, g.i, g.j))
+    edges = [g.pair for g in sorted(strong, key=lambda g: g.pair)]
+    weak_edges: list[tuple[int, int]] = []
+    if cfg.bridge_weak_edges:
+        parent = list(range(n))
+
+        def find(a: int) -> int:
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+
+        for i, j in edges:
+            parent[find(i)] = find(j)
+        for g in weak:
+            ri, rj = find(g.i), find(g.j)
+            if ri != rj:
+                parent[ri] = rj
+                weak_edges.append(g.pair)
+    edges = sorted(edges + weak_edges)
+    comps = [c for c in _components(n, edges) if len(c) >= cfg.min_component_size and set(c) <= active_set]
+    in_model = {k for c in comps for k in c}
+    left_out: dict[int, str] = {}
+    for k in sorted(active_set - in_model):
+        mine = [g for g in pairs.values() if k in (g.i, g.j)]
+        best_boxes = max((len(g.box_matches) for g in mine), default=0)
+        best_inl = max((g.num_inliers for g in mine), default=0)
+        if not mine or best_boxes == 0:
+            left_out[k] = "no box matched with any other image"
+        elif all(g.status == "few_boxes" for g in mine):
+            left_out[k] = f"too few matched boxes with every other image (best: {best_boxes})"
+        else:
+            left_out[k] = f"no pair with enough 5-point inliers (best: {best_inl})"
+    return ViewGraph(edges=edges, components=comps, weak_edges=weak_edges, left_out=left_out)
+
+
+def edge_arrays(
+    component: list[int], edges: list[tuple[int, int]], pairs: dict[tuple[int, int], PairGeometry]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Edges of one component in local indices: (E, 2) index pairs, (E, 3, 3) R, (E, 3) t, (E,) inlier counts."""
+    local = {g: k for k, g in enumerate(component)}
+    sel = [e for e in edges if e[0] in local and e[1] in local]
+    idx = np.array([(local[i], local[j]) for i, j in sel], dtype=np.int64).reshape(-1, 2)
+    R = np.array([pairs[e].cam2_from_cam1.R for e in sel]).reshape(-1, 3, 3)
+    t = np.array([pairs[e].cam2_from_cam1.t for e in sel]).reshape(-1, 3)
+    w = np.array([pairs[e].num_inliers for e in sel], dtype=np.float64)
+    return idx, R, t, w
