@@ -45,12 +45,21 @@ def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0
 
 
 def project(camera: CameraSpec, pose: Rigid3, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pinhole projection of world points (N, 3) -> (prago pixels (N, 2), depths (N,))."""
-    fx, fy, cx, cy = camera.params[:4]
+    """Projection of world points (N, 3) -> (prago pixels (N, 2), depths (N,)).
+
+    PINHOLE in closed form; other models through pycolmap's ``img_from_cam`` (lens distortion). Points
+    behind the camera get the (meaningless) pinhole formula of the PINHOLE case or NaN.
+    """
     Xc = pose.apply(X)
     z = Xc[:, 2]
-    zs = np.where(np.abs(z) < 1e-12, 1e-12, z)
-    uv = np.stack([fx * Xc[:, 0] / zs + cx, fy * Xc[:, 1] / zs + cy], axis=1)
+    if camera.model == "PINHOLE":
+        fx, fy, cx, cy = camera.params[:4]
+        zs = np.where(np.abs(z) < 1e-12, 1e-12, z)
+        return np.stack([fx * Xc[:, 0] / zs + cx, fy * Xc[:, 1] / zs + cy], axis=1), z
+    uv = np.full((len(X), 2), np.nan)
+    front = z > 1e-9
+    if front.any():
+        uv[front] = np.asarray(camera.to_pycolmap().img_from_cam(Xc[front]), dtype=np.float64)
     return uv, z
 
 
@@ -131,7 +140,7 @@ def make_scene(
     for k, p in enumerate(poses):
         uv[k], depth[k] = project(camera, p, points)
     inside = (uv[..., 0] >= 1) & (uv[..., 0] <= camera.width - 1) & (uv[..., 1] >= 1) & (uv[..., 1] <= camera.height - 1)
-    visible = (depth > 0.1) & inside
+    visible = (depth > 0.1) & inside & np.isfinite(uv).all(-1)
     return Scene(poses, camera, points, obj, n_objects, uv, depth, visible)
 
 

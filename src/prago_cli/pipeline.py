@@ -26,7 +26,7 @@ from prago_cli.io.images import list_images
 from prago_cli.rotation_averaging import average_rotations
 from prago_cli.translation_averaging import average_translations, edge_directions, refine_positions_with_points, weakly_constrained
 from prago_cli.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
-from prago_cli.two_view import estimate_all_pairs, normalise_keypoints
+from prago_cli.two_view import estimate_all_pairs, normalise_keypoints, translation_given_rotation
 from prago_cli.types import CameraSpec, ImageBoxes, ImageFeatures, ImageInfo, ModelResult, PairGeometry, RunResult
 from prago_cli.view_graph import build_view_graph, edge_arrays
 
@@ -66,6 +66,26 @@ class _Timer:
         return _Ctx()
 
 
+def _matches_explained_score(component, matches, normalised, cameras, cfg: RunConfig):
+    """Score of candidate rotations: putative matches of all pairs of the component that some translation
+    explains once the relative rotation is fixed (2-point RANSAC, :func:`translation_given_rotation`)."""
+    local = {g: k for k, g in enumerate(component)}
+    comp = set(component)
+    todo = [(p, m) for p, m in sorted(matches.items()) if p[0] in comp and p[1] in comp and len(m) >= cfg.two_view.min_matches]
+
+    def score(R_abs: np.ndarray) -> float:
+        total = 0
+        for (i, j), m in todo:
+            R_ij = R_abs[local[j]] @ R_abs[local[i]].T
+            focal = 0.5 * (cameras[i].mean_focal + cameras[j].mean_focal)
+            _, inl = translation_given_rotation(normalised[i][m[:, 0]], normalised[j][m[:, 1]], R_ij, focal,
+                                                cfg.two_view.threshold_px * 2.0, seed=cfg.seed + i * 131 + j)
+            total += int(inl.sum())
+        return float(total)
+
+    return score
+
+
 def reconstruct_component(
     component: list[int],
     edges: list[tuple[int, int]],
@@ -78,22 +98,41 @@ def reconstruct_component(
     timer: _Timer,
 ) -> ModelResult:
     """Rotation averaging, BATA and triangulation of one connected component (global image indices)."""
-    idx, R_rel, t_rel, w = edge_arrays(component, edges, pairs)
     n = len(component)
     comp = set(component)
     local = {g: k for k, g in enumerate(component)}
+    # every verified pair of the component: robust averaging down-weights the wrong weak ones, and a
+    # spanning tree with few cycles fixes rotations but leaves translations floppy
+    cand = sorted(p for p, g in pairs.items() if g.status == "ok" and p[0] in comp and p[1] in comp)
+    ra_edges = cand if cfg.rotation.edges == "candidates" else [e for e in edges if e[0] in comp and e[1] in comp]
+    idx, R_rel, t_rel, w = edge_arrays(component, ra_edges, pairs)
     with timer.stage("rotation_averaging"):
-        R_abs = average_rotations(n, idx, R_rel, w, cfg.rotation, seed=cfg.seed)
+        score = _matches_explained_score(component, matches, normalised, cameras, cfg)
+        R_abs = average_rotations(n, idx, R_rel, w, cfg.rotation, seed=cfg.seed, score=score)
     with timer.stage("translation_averaging"):
-        # BATA takes every candidate edge of the component (its robust weights handle the weak ones):
-        # a spanning tree with few cycles fixes rotations but leaves translations floppy.
-        cand = sorted(p for p, g in pairs.items() if g.status == "ok" and p[0] in comp and p[1] in comp)
-        t_idx, _, t_t, t_w = edge_arrays(component, cand, pairs)
-        v = edge_directions(R_abs, t_idx, t_t)
-        centres = average_translations(n, t_idx, v, t_w, cfg.translation, seed=cfg.seed)
+        # With the global rotations fixed, re-estimate every pair's translation direction (2-point
+        # RANSAC on all its putative matches): a pair whose 5-point rotation was wrong gets a wrong t
+        # from it, and pairs the 5-point solver could not verify still carry a direction.
+        t_pairs, t_dirs, t_w, t_inliers = [], [], [], {}
+        for (i, j), m in sorted(matches.items()):
+            if i not in comp or j not in comp or len(m) < cfg.two_view.min_matches:
+                continue
+            R_ij = R_abs[local[j]] @ R_abs[local[i]].T
+            focal = 0.5 * (cameras[i].mean_focal + cameras[j].mean_focal)
+            t, inl = translation_given_rotation(normalised[i][m[:, 0]], normalised[j][m[:, 1]], R_ij, focal,
+                                                cfg.two_view.threshold_px * 2.0, seed=cfg.seed + i * 131 + j)
+            if t is None or inl.sum() < cfg.two_view.min_inliers:
+                continue
+            t_pairs.append((local[i], local[j]))
+            t_dirs.append(t)
+            t_w.append(float(inl.sum()))
+            t_inliers[(i, j)] = m[inl]
+        t_idx = np.array(t_pairs, dtype=np.int64).reshape(-1, 2)
+        v = edge_directions(R_abs, t_idx, np.array(t_dirs).reshape(-1, 3))
+        centres = average_translations(n, t_idx, v, np.array(t_w), cfg.translation, seed=cfg.seed)
         positioned_with_points = False
         if cfg.positioning.enabled and n > 2:
-            cand_tracks, _ = build_tracks([len(f) for f in features], {p: pairs[p].inlier_matches for p in cand})
+            cand_tracks, _ = build_tracks([len(f) for f in features], t_inliers)
             local_tracks = [np.stack([[local[int(a)] for a in t[:, 0]], t[:, 1]], 1) for t in cand_tracks]
             bearings = []
             for g in component:
@@ -119,6 +158,7 @@ def reconstruct_component(
     stats = {
         "num_images": n,
         "num_edges": int(len(idx)),
+        "num_translation_edges": int(len(t_idx)),
         "weakly_constrained_images": [component[k] for k in weakly_constrained(n, t_idx)],
         "positioned_with_points": positioned_with_points,
         "num_tracks": len(tracks),
@@ -129,7 +169,7 @@ def reconstruct_component(
     }
     return ModelResult(
         image_ids=sorted(component), cam_from_world=cam_from_world, points_xyz=xyz, points_rgb=rgb,
-        points_error=errors, tracks=kept, edges=[e for e in edges if e[0] in comp], stats=stats,
+        points_error=errors, tracks=kept, edges=list(ra_edges), stats=stats,
     )
 
 

@@ -17,7 +17,9 @@ Entry point: :func:`average_rotations`. Edges are ``(i, j)`` with the rotation o
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.sparse.csgraph import minimum_spanning_tree, breadth_first_order
@@ -33,6 +35,8 @@ class RotationAveragingConfig:
     sigma_deg: float = 5.0  # Geman-McClure scale
     weight_by_support: bool = True  # multiply robust weights by the edge weights (inlier counts)
     tol_rad: float = 1e-7  # stop when the largest update is below this
+    num_hypotheses: int = 32  # spanning trees tried as starts (1: the maximum spanning tree only)
+    edges: str = "candidates"  # "candidates": every verified pair of the component | "graph": view-graph edges only
 
 
 def _laplacian_solve(n: int, edges: np.ndarray, w: np.ndarray, rhs_edge: np.ndarray, ref: int) -> np.ndarray:
@@ -103,7 +107,11 @@ def irls_rotation_averaging(
     w_edge = w_edge / w_edge.mean()
     degree = np.bincount(edges.ravel(), weights=np.r_[w_edge, w_edge], minlength=n)
     ref = int(np.argmax(degree))
-    R = spanning_tree_init(n, edges, rel, w_edge, ref) if init is None else np.array(init, dtype=np.float64)
+    if init is None:
+        w_tree = np.ones(len(edges)) if weights is None else np.asarray(weights, float)
+        R = spanning_tree_init(n, edges, rel, w_tree, ref)
+    else:
+        R = np.array(init, dtype=np.float64)
     # L1: each outer step reweights the linearised problem towards least absolute deviations
     for _ in range(cfg.l1_iters):
         omega = residuals(R, edges, rel)
@@ -160,6 +168,43 @@ def glomap_rotation_averaging(
     return R
 
 
+def spanning_tree_hypotheses(
+    n: int, edges: np.ndarray, weights: np.ndarray, num: int, seed: int = 0
+) -> list[np.ndarray]:
+    """Distinct spanning trees (as arrays of edge indices): the maximum-weight tree first, then trees of
+    randomly perturbed weights (log-normal, deterministic under ``seed``)."""
+    rng = np.random.default_rng(seed)
+    out: list[np.ndarray] = []
+    seen: set[tuple[int, ...]] = set()
+    for k in range(max(1, num)):
+        w = weights if k == 0 else weights * np.exp(rng.normal(0.0, 1.0, len(weights)))
+        parent = list(range(n))
+
+        def find(a: int) -> int:
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+
+        tree = []
+        for e in np.argsort(-w, kind="stable"):
+            a, b = find(int(edges[e, 0])), find(int(edges[e, 1]))
+            if a != b:
+                parent[a] = b
+                tree.append(int(e))
+        key = tuple(sorted(tree))
+        if key not in seen:
+            seen.add(key)
+            out.append(np.array(key, dtype=np.int64))
+    return out
+
+
+def consensus_score(R: np.ndarray, edges: np.ndarray, rel: np.ndarray, weights: np.ndarray, thr_deg: float = 5.0) -> float:
+    """Support of a solution: sum of sqrt(weight) over the edges it explains within ``thr_deg``."""
+    ok = np.linalg.norm(residuals(R, edges, rel), axis=1) < np.deg2rad(thr_deg)
+    return float(np.sum(np.sqrt(weights) * ok))
+
+
 def average_rotations(
     n: int,
     edges: np.ndarray,
@@ -167,24 +212,58 @@ def average_rotations(
     weights: np.ndarray | None = None,
     cfg: RotationAveragingConfig = RotationAveragingConfig(),
     seed: int = 0,
+    score: Callable[[np.ndarray], float] | None = None,
 ) -> np.ndarray:
     """Average relative rotations on a connected graph of ``n`` cameras.
+
+    With ``cfg.num_hypotheses > 1`` (irls), several spanning trees start the robust averaging and the
+    solution with the best ``score`` wins (default :func:`consensus_score`; the pipeline scores by how
+    many putative matches of *every* pair the rotations explain, which picks the right one of two
+    weak bridges where inlier counts cannot).
 
     Args:
         edges: (E, 2) camera indices ``(i, j)``.
         rel: (E, 3, 3) rotations of ``cam_j_from_cam_i``.
         weights: (E,) edge support (inlier counts); None for uniform.
+        score: optional callable ``(n, 3, 3) cam_from_world rotations -> float`` (higher is better).
 
     Returns:
         (n, 3, 3) ``cam_from_world`` rotations, gauge fixed by the best-connected camera.
     """
     if n == 1:
         return np.eye(3)[None]
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    rel = np.asarray(rel, dtype=np.float64).reshape(-1, 3, 3)
+    w = np.ones(len(edges)) if weights is None else np.asarray(weights, dtype=np.float64)
     if cfg.method == "glomap":
-        R = glomap_rotation_averaging(n, edges, rel, weights, seed)
+        R = glomap_rotation_averaging(n, edges, rel, w, seed)
         if R is not None:
             return R
         # GLOMAP can refuse tiny graphs; the robust IRLS path always answers
     elif cfg.method != "irls":
         raise ValueError(f"unknown rotation averaging method {cfg.method!r} (irls | glomap)")
-    return irls_rotation_averaging(n, edges, rel, weights, cfg)
+    trees = spanning_tree_hypotheses(n, edges, w, cfg.num_hypotheses, seed)
+    w_norm = w / w.mean()
+    degree = np.bincount(edges.ravel(), weights=np.r_[w_norm, w_norm], minlength=n)
+    ref = int(np.argmax(degree))
+    solutions: list[np.ndarray] = []
+    no_l1 = dataclasses.replace(cfg, l1_iters=0)
+    for k, tree in enumerate(trees):
+        init = spanning_tree_init(n, edges[tree], rel[tree], w[tree], ref)
+        # L1 steps pull every start towards the same (weighted-median) basin: only the maximum
+        # spanning tree gets them, the other starts keep their own basin for the score to judge
+        R = irls_rotation_averaging(n, edges, rel, w, cfg if k == 0 else no_l1, init=init)
+        if not any(_same_solution(R, S) for S in solutions):
+            solutions.append(R)
+    if len(solutions) == 1:
+        return solutions[0]
+    scorer = score if score is not None else (lambda R: consensus_score(R, edges, rel, w))
+    scores = [scorer(R) for R in solutions]
+    return solutions[int(np.argmax(scores))]
+
+
+def _same_solution(A: np.ndarray, B: np.ndarray, tol_deg: float = 0.5) -> bool:
+    """True when two solutions agree up to the gauge (relative rotations within ``tol_deg``)."""
+    G = np.swapaxes(A, -1, -2) @ B  # R_i^A^T R_i^B: equal for all i when B = A G
+    d = so3_log(np.swapaxes(G[0], -1, -2)[None] @ G)
+    return bool(np.all(np.linalg.norm(d, axis=1) < np.deg2rad(tol_deg)))

@@ -120,9 +120,14 @@ def average_translations(
     keep = np.arange(n) != ref  # gauge: the best-connected camera at the origin (recentred at the end)
     c = c - c[ref]
     ei, ej = edges[:, 0], edges[:, 1]
+    B = np.zeros((E, n))  # incidence: (B c)_e = c_i - c_j
+    B[np.arange(E), ei] = 1.0
+    B[np.arange(E), ej] = -1.0
+    Bk = B[:, keep]
     w_edge = np.ones(E)
     if weights is not None and cfg.weight_by_support:
         w_edge = np.asarray(weights, float) / np.mean(weights)
+    eye = np.eye(n - 1)
     for _ in range(cfg.outer_iters):
         r = bata_residuals(c, edges, v)
         w = w_edge * np.where(r <= cfg.robust_threshold, 1.0, cfg.robust_threshold / np.maximum(r, 1e-12))
@@ -132,19 +137,15 @@ def average_translations(
             dot = (diff * v).sum(1)
             d = np.where(dot > 0, dot / np.maximum((diff**2).sum(1), 1e-300), 0.0)
             # residual_e = d_e (c_i - c_j) - v_e: the normal equations are a Laplacian with weights
-            # w_e d_e^2, the same for each axis, and right-hand sides +-w_e d_e v_e
-            lw = w * d * d
-            L = (np.bincount(ei * n + ej, lw, n * n) + np.bincount(ej * n + ei, lw, n * n)).reshape(n, n)
-            L = np.diag(L.sum(1)) - L
-            wd = (w * d)[:, None] * v
-            b = np.stack([np.bincount(ei, wd[:, k], n) - np.bincount(ej, wd[:, k], n) for k in range(3)], 1)
-            Lr = L[keep][:, keep]
-            Lr += 1e-9 * max(float(np.trace(Lr)) / max(len(Lr), 1), 1e-12) * np.eye(len(Lr))
+            # w_e d_e^2, the same for each axis, and right-hand sides B^T (w_e d_e v_e)
+            Lr = Bk.T @ ((w * d * d)[:, None] * Bk)
+            Lr += 1e-9 * max(float(np.trace(Lr)) / (n - 1), 1e-12) * eye
+            rhs = Bk.T @ ((w * d)[:, None] * v)
             c = np.zeros((n, 3))
             try:
-                c[keep] = np.linalg.solve(Lr, b[keep])
+                c[keep] = np.linalg.solve(Lr, rhs)
             except np.linalg.LinAlgError:
-                c[keep] = np.linalg.lstsq(Lr, b[keep], rcond=None)[0]
+                c[keep] = np.linalg.lstsq(Lr, rhs, rcond=None)[0]
         scale = max(np.abs(c).max(), 1e-12)
         if np.abs(c - c_prev_outer).max() / scale < cfg.tol:
             break
@@ -163,6 +164,7 @@ def weakly_constrained(n: int, edges: np.ndarray) -> list[int]:
 class PointPositioningConfig:
     enabled: bool = True  # refine BATA's centres with point tracks, rotations fixed
     min_track_length: int = 3  # tracks through fewer cameras carry no scale information
+    max_tracks: int = 1000  # the longest tracks (enough to fix every baseline; the cost grows with tracks)
     robust_threshold: float = 0.1  # Huber threshold on the chordal bearing residual (about 5.7 degrees)
     camera_edge_weight: float = 1.0  # weight of a camera-camera direction relative to one observation
     max_iters: int = 100  # Levenberg-Marquardt iterations (upper bound)
@@ -212,7 +214,8 @@ def refine_positions_with_points(
         (n, 3) centres (centroid 0, mean distance to it 1), or None with too few long tracks.
     """
     n = len(centres)
-    sel = [t for t in tracks if len(t) >= cfg.min_track_length]
+    order = sorted(range(len(tracks)), key=lambda k: (-len(tracks[k]), k))
+    sel = [tracks[k] for k in order[: cfg.max_tracks] if len(tracks[k]) >= cfg.min_track_length]
     if n < 3 or len(sel) < 3:
         return None
     obs_pt = np.concatenate([np.full(len(t), p) for p, t in enumerate(sel)])
@@ -255,8 +258,8 @@ def refine_positions_with_points(
     pa, pb = np.concatenate(pa), np.concatenate(pb)
     for _ in range(cfg.max_iters):
         r, J, w, _ = _bearing_terms(X[obs_pt] - c[obs_cam], obs_dir, cfg.robust_threshold)
-        JtJ = w[:, None, None] * np.einsum("oki,okj->oij", J, J)  # w J^T J, the same block for X and c
-        Jtr = w[:, None] * np.einsum("oki,ok->oi", J, r)
+        JtJ = w[:, None, None] * (np.swapaxes(J, 1, 2) @ J)  # w J^T J, the same block for X and c
+        Jtr = w[:, None] * (np.swapaxes(J, 1, 2) @ r[:, :, None])[:, :, 0]
         Hpp = np.zeros((P, 3, 3))
         np.add.at(Hpp, obs_pt, JtJ)
         gp = np.zeros((P, 3))
@@ -281,7 +284,8 @@ def refine_positions_with_points(
             Hpp_d = Hpp + lam * (np.einsum("pii->pi", Hpp)[:, :, None] * np.eye(3)[None] + 1e-9 * np.eye(3)[None])
             Hinv = np.linalg.inv(Hpp_d)
             # Schur complement: S = Hcc - sum_p Hcp Hpp^-1 Hpc with Hpc = -JtJ per observation
-            blocks = np.einsum("aij,ajk,akl->ail", JtJ[pa], Hinv[obs_pt[pa]], JtJ[pb])
+            JH = JtJ @ Hinv[obs_pt]  # (O, 3, 3) per observation: JtJ_o Hpp^-1
+            blocks = JH[pa] @ JtJ[pb]
             S = Hcc.copy()
             np.add.at(S, (obs_cam[pa], obs_cam[pb]), -blocks)
             S = S.transpose(0, 2, 1, 3).reshape(3 * n, 3 * n)

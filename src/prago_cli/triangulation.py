@@ -88,21 +88,19 @@ def build_tracks(num_keypoints: list[int], pair_matches: dict[tuple[int, int], n
     _, labels = connected_components(graph, directed=False)
     used = np.unique(np.r_[a, b])
     lab = labels[used]
-    order = np.lexsort((used, lab))
-    used, lab = used[order], lab[order]
     image_of = np.searchsorted(offsets, used, side="right") - 1
     kp_of = used - offsets[image_of]
-    tracks: list[np.ndarray] = []
-    dropped = 0
-    for idx in np.split(np.arange(len(used)), np.flatnonzero(np.diff(lab)) + 1):
-        if len(idx) < 2:
-            continue
-        imgs = image_of[idx]
-        if len(np.unique(imgs)) != len(imgs):
-            dropped += 1
-            continue
-        tracks.append(np.stack([imgs, kp_of[idx]], 1).astype(np.int64))
-    return tracks, dropped
+    order = np.lexsort((kp_of, image_of, lab))
+    lab, image_of, kp_of = lab[order], image_of[order], kp_of[order]
+    # a track with two keypoints of one image is ambiguous: drop it whole
+    same = (lab[1:] == lab[:-1]) & (image_of[1:] == image_of[:-1])
+    conflicted = np.unique(lab[1:][same])
+    ok = ~np.isin(lab, conflicted)
+    lab, image_of, kp_of = lab[ok], image_of[ok], kp_of[ok]
+    bounds = np.r_[0, np.flatnonzero(np.diff(lab)) + 1, len(lab)]
+    obs = np.stack([image_of, kp_of], 1).astype(np.int64)
+    tracks = [obs[s0:s1] for s0, s1 in zip(bounds[:-1], bounds[1:]) if s1 - s0 >= 2]
+    return tracks, int(len(conflicted))
 
 
 def _dlt(P: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -140,7 +138,9 @@ def triangulate_tracks(
     pts: list[np.ndarray] = []
     kept: list[np.ndarray] = []
     errs: list[float] = []
-    pending = [t[np.isin(t[:, 0], list(cam_from_world))] for t in tracks]
+    posed = np.zeros(max([len(keypoints)] + [int(t[:, 0].max()) + 1 for t in tracks]), dtype=bool)
+    posed[list(cam_from_world)] = True
+    pending = [t if posed[t[:, 0]].all() else t[posed[t[:, 0]]] for t in tracks]
     for _round in range(4):
         pending = [t for t in pending if len(t) >= max(2, cfg.min_track_length)]
         if not pending:
@@ -164,21 +164,22 @@ def triangulate_tracks(
                     if ok.any():
                         uv = np.asarray(pycams[int(k)].img_from_cam(Xc[ok, li]))
                         err[ok, li] = np.linalg.norm(uv - keypoints[int(k)][G[ok, li, 1]], axis=1)
-            for t_idx in range(len(G)):
+            bad = ~np.all(err <= cfg.max_reproj_error_px, axis=1)
+            for t_idx in np.flatnonzero(bad):  # drop the worst observation and try again
                 e = err[t_idx]
-                bad = ~(e <= cfg.max_reproj_error_px)
-                if bad.any():
-                    worst = int(np.argmax(np.where(np.isfinite(e), e, 1e300)))
-                    retry.append(np.delete(G[t_idx], worst, axis=0))
-                    continue
-                rays = X[t_idx][None] - np.stack([centre_of[int(k)] for k in G[t_idx, :, 0]])
-                rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
-                cosines = rays @ rays.T
-                if cosines.min() > cos_min:
-                    continue
+                worst = int(np.argmax(np.where(np.isfinite(e), e, 1e300)))
+                retry.append(np.delete(G[t_idx], worst, axis=0))
+            good = np.flatnonzero(~bad)
+            if len(good) == 0:
+                continue
+            centres = np.stack([[centre_of[int(k)] for k in tr[:, 0]] for tr in G[good]])  # (T, L, 3)
+            rays = X[good][:, None, :] - centres
+            rays /= np.maximum(np.linalg.norm(rays, axis=2, keepdims=True), 1e-12)
+            min_cos = np.einsum("tai,tbi->tab", rays, rays).min(axis=(1, 2))
+            for t_idx in good[min_cos <= cos_min]:
                 pts.append(X[t_idx])
                 kept.append(G[t_idx])
-                errs.append(float(e.mean()))
+                errs.append(float(err[t_idx].mean()))
         pending = retry
     if not pts:
         return np.zeros((0, 3)), [], np.zeros(0)

@@ -211,3 +211,71 @@ def estimate_all_pairs(
             if progress:
                 progress("two_view", k + 1, len(todo))
     return out
+
+
+def translation_given_rotation(
+    x1: np.ndarray, x2: np.ndarray, R: np.ndarray, focal: float, threshold_px: float = 2.0, num_samples: int = 64, seed: int = 0
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """Best translation direction of a pair whose relative rotation is known (2-point RANSAC).
+
+    With ``R`` fixed the epipolar constraint ``x2^T [t]x R x1 = 0`` reads ``t . ((R x1) x x2) = 0``, so two
+    correspondences give ``t`` as a cross product. Inliers are judged by the Sampson distance (pixels,
+    through ``focal``); the sign of ``t`` is chosen by cheirality.
+
+    Args:
+        x1, x2: (N, 2) normalised coordinates; R: rotation of ``cam2_from_cam1``.
+
+    Returns:
+        (unit t or None, (N,) inlier mask).
+    """
+    N = len(x1)
+    mask = np.zeros(N, dtype=bool)
+    if N < 2:
+        return None, mask
+    h1 = np.c_[x1, np.ones(N)] @ R.T
+    h2 = np.c_[x2, np.ones(N)]
+    normals = np.cross(h1, h2)  # t . n_k = 0 for an exact correspondence
+    rng = np.random.default_rng(seed)
+    a = rng.integers(0, N, num_samples)
+    b = rng.integers(0, N, num_samples)
+    cand = np.cross(normals[a], normals[b])
+    nrm = np.linalg.norm(cand, axis=1)
+    cand = cand[nrm > 1e-12] / nrm[nrm > 1e-12, None]
+    if len(cand) == 0:
+        return None, mask
+    # Sampson distances of every correspondence under every candidate, (K, N)
+    num = (cand @ normals.T) ** 2
+    Ex1 = np.cross(cand[:, None, :], h1[None, :, :])  # [t]x R x1
+    Etx2 = np.cross(h2[None, :, :], cand[:, None, :]) @ R  # R^T (x2 x t)
+    den = Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2
+    err = np.sqrt(num / np.maximum(den, 1e-300)) * focal
+    counts = (err < threshold_px).sum(1)
+    k = int(np.argmax(counts))
+    best_t, mask = cand[k], err[k] < threshold_px
+    # cheirality: most inliers must triangulate in front of both cameras
+    if best_t is not None and mask.any():
+        depth_ok = _positive_depth(Rigid3(R, best_t), x1[mask], x2[mask])
+        if depth_ok.mean() < 0.5:
+            best_t = -best_t
+            depth_ok = ~depth_ok
+        inl_idx = np.flatnonzero(mask)
+        mask = np.zeros(N, dtype=bool)
+        mask[inl_idx[depth_ok]] = True
+    return best_t, mask
+
+
+def _positive_depth(cam2_from_cam1: Rigid3, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """(N,) True where the midpoint triangulation lies in front of both cameras."""
+    r1 = np.c_[x1, np.ones(len(x1))]
+    r2 = np.c_[x2, np.ones(len(x2))] @ cam2_from_cam1.R
+    c2 = cam2_from_cam1.inverse().t
+    a11 = (r1 * r1).sum(1)
+    a12 = -(r1 * r2).sum(1)
+    a22 = (r2 * r2).sum(1)
+    b1 = r1 @ c2
+    b2 = -(r2 @ c2)
+    det = a11 * a22 - a12 * a12
+    det = np.where(np.abs(det) < 1e-12, 1e-12, det)
+    s1 = (b1 * a22 - a12 * b2) / det
+    s2 = (a11 * b2 - a12 * b1) / det
+    return (s1 > 0) & (s2 > 0)

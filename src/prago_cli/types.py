@@ -12,6 +12,7 @@ Frames and units, once for the whole package:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,11 +56,16 @@ class CameraSpec:
 
     @property
     def mean_focal(self) -> float:
-        import pycolmap
+        """Mean focal length in pixels (fx, fy averaged)."""
+        return _mean_focal(self.model, self.params)
 
-        cam = self.to_pycolmap()
-        idx = list(cam.focal_length_idxs())
-        return float(np.mean([self.params[k] for k in idx]))
+
+@functools.lru_cache(maxsize=1024)
+def _mean_focal(model: str, params: tuple[float, ...]) -> float:
+    import pycolmap
+
+    cam = pycolmap.Camera(model=model, width=1, height=1, params=np.asarray(params, dtype=np.float64))
+    return float(np.mean([params[k] for k in cam.focal_length_idxs()]))
 
 
 @dataclass

@@ -1,0 +1,164 @@
+"""End-to-end test of ``pipeline.reconstruct_component`` on a synthetic scene with exact ground truth.
+
+Features, matches and boxes come from tests/synthetic.py; pairs go through the real box association
+and 5-point stage (``two_view.estimate_pair``), then rotation averaging, BATA, point-based positioning
+and triangulation run as ``prago run`` would run them. The poses are compared with the ground truth
+after a similarity alignment.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from prago_cli.config import RunConfig
+from prago_cli.evaluation import umeyama_sim3
+from prago_cli.features import match_all_pairs
+from prago_cli.pipeline import _Timer, reconstruct_component
+from prago_cli.two_view import estimate_pair, normalise_keypoints
+from prago_cli.view_graph import build_view_graph
+from synthetic import align_rotations, direction_error_deg, make_boxes, make_features, make_scene, rotation_error_deg
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    rng = np.random.default_rng(77)
+    scene = make_scene(rng, n_cams=8, n_points=600)
+    sf = make_features(scene, rng, noise_px=0.5, outlier_frac=0.05, n_distractors=100)
+    boxes, _ = make_boxes(scene, rng, instances=False)
+    cfg = RunConfig()
+    matches = match_all_pairs(sf.features, cfg.matching)
+    pairs = {
+        (i, j): estimate_pair(
+            i, j, scene.camera, scene.camera, sf.features[i], sf.features[j], m, boxes[i], boxes[j],
+            cfg.two_view, cfg.box_association, seed=cfg.seed,
+        )
+        for (i, j), m in matches.items()
+    }
+    normalised = [normalise_keypoints(scene.camera, f.keypoints) for f in sf.features]
+    return scene, sf, boxes, matches, pairs, normalised
+
+
+def _run(inputs, cfg: RunConfig, component=None, edges=None):
+    scene, sf, _, matches, pairs, normalised = inputs
+    graph = build_view_graph(scene.n_cams, pairs, cfg.view_graph)
+    component = component or graph.components[0]
+    edges = edges if edges is not None else graph.edges
+    timer = _Timer(None)
+    model = reconstruct_component(component, edges, pairs, matches, scene.cameras, sf.features, normalised, cfg, timer)
+    return model, timer, graph
+
+
+def _pose_errors(scene, model):
+    ids = model.image_ids
+    R_est = np.array([model.cam_from_world[k].R for k in ids])
+    c_est = np.array([model.cam_from_world[k].centre() for k in ids])
+    rot = align_rotations(R_est, scene.rotations[ids])
+    s, R, t = umeyama_sim3(c_est, scene.centres[ids])
+    pos = np.linalg.norm(s * c_est @ R.T + t - scene.centres[ids], axis=1) / scene.size
+    return rot, pos, (s, R, t)
+
+
+def test_inputs_are_sane(inputs):
+    scene, sf, _, matches, pairs, _ = inputs
+    assert all(g.status == "ok" for g in pairs.values())
+    for (i, j), m in matches.items():
+        assert sf.is_true_match(i, j, m).mean() > 0.85
+
+
+def test_reconstruct_component_default_stages(inputs):
+    scene, sf, _, _, pairs, _ = inputs
+    cfg = RunConfig()
+    model, timer, graph = _run(inputs, cfg)
+    assert graph.components == [list(range(scene.n_cams))]
+    assert model.image_ids == list(range(scene.n_cams))
+    rot, pos, (s, R, t) = _pose_errors(scene, model)
+    assert rot.max() < 0.5
+    assert pos.max() < 0.02
+    # 3D points: present, tracks of two or more views, close to the true points once aligned
+    assert len(model.points_xyz) > 0.8 * len(scene.points)
+    assert len(model.tracks) == len(model.points_xyz) == len(model.points_error) == len(model.points_rgb)
+    assert all(len(tr) >= 2 for tr in model.tracks)
+    assert np.all(model.points_error <= cfg.triangulation.max_reproj_error_px)
+    X = s * model.points_xyz @ R.T + t
+    pid = np.array([sf.point_ids[int(tr[0, 0])][int(tr[0, 1])] for tr in model.tracks])
+    real = pid >= 0
+    assert real.mean() > 0.95
+    err = np.linalg.norm(X[real] - scene.points[pid[real]], axis=1)
+    assert np.median(err) < 0.005 * scene.size
+    # every observation of a track belongs to the same 3D point for nearly all tracks
+    consistent = [len({int(sf.point_ids[int(a)][int(b)]) for a, b in tr}) == 1 for tr in model.tracks]
+    assert np.mean(consistent) > 0.97
+    # the stats and timings describe the run
+    st = model.stats
+    assert st["num_images"] == scene.n_cams and st["num_points3D"] == len(model.points_xyz)
+    assert st["positioned_with_points"] is True
+    assert st["weakly_constrained_images"] == []
+    assert st["mean_track_length"] > 4
+    assert 0 < st["mean_reprojection_error_px"] < 1.5
+    assert {"rotation_averaging", "translation_averaging", "triangulation"} <= set(timer.timings)
+    # the rotation-averaging edges: at least the view-graph edges, only verified pairs
+    assert set(graph.edges) <= set(model.edges) <= {p for p, g in pairs.items() if g.status == "ok"}
+
+
+def test_reconstruct_component_bata_only(inputs):
+    scene = inputs[0]
+    cfg = RunConfig().replace(positioning={"enabled": False}, triangulation={"reverify_all_pairs": False})
+    model, _, _ = _run(inputs, cfg)
+    rot, pos, _ = _pose_errors(scene, model)
+    assert model.stats["positioned_with_points"] is False
+    assert rot.max() < 0.5
+    assert pos.max() < 0.02
+    assert len(model.points_xyz) > 0.5 * len(scene.points)
+    assert all(len(tr) >= 2 for tr in model.tracks)
+
+
+def test_reconstruct_sub_component_with_glomap_rotations(inputs):
+    scene = inputs[0]
+    comp = [1, 2, 4, 6]
+    cfg = RunConfig().replace(rotation={"method": "glomap"})
+    graph = build_view_graph(scene.n_cams, inputs[4], cfg.view_graph)
+    edges = [e for e in graph.edges if e[0] in comp and e[1] in comp]
+    model, _, _ = _run(inputs, cfg, component=comp, edges=edges)
+    assert model.image_ids == comp
+    rot, pos, _ = _pose_errors(scene, model)
+    assert rot.max() < 0.5
+    assert pos.max() < 0.02
+    # tracks only use the component's images
+    assert all(set(tr[:, 0].tolist()) <= set(comp) for tr in model.tracks)
+
+
+def test_weakly_connected_camera_is_placed_by_the_points(inputs):
+    """Camera 7 is matched with camera 6 only: camera-camera directions fix it only along one ray, the
+    point tracks (through camera 6 to the others) fix it fully."""
+    scene, sf, boxes, matches, pairs, normalised = inputs
+    weak = dict(pairs)
+    for k in range(6):
+        g = copy.copy(pairs[(k, 7)])
+        g.status = "few_matches"
+        weak[(k, 7)] = g
+    few = {p: m for p, m in matches.items() if not (p[1] == 7 and p[0] < 6)}
+    data = (scene, sf, boxes, few, weak, normalised)
+    model, _, graph = _run(data, RunConfig())
+    assert graph.components == [list(range(scene.n_cams))]
+    assert model.stats["weakly_constrained_images"] == [7]
+    assert model.stats["positioned_with_points"] is True
+    rot, pos, _ = _pose_errors(scene, model)
+    assert rot.max() < 0.5
+    assert pos.max() < 0.02
+
+
+def test_two_image_component(inputs):
+    scene = inputs[0]
+    model, _, _ = _run(inputs, RunConfig(), component=[0, 3], edges=[(0, 3)])
+    assert model.image_ids == [0, 3]
+    assert model.stats["positioned_with_points"] is False
+    assert sorted(model.stats["weakly_constrained_images"]) == [0, 3]
+    est = model.cam_from_world[3] * model.cam_from_world[0].inverse()
+    gt = scene.relative(0, 3)
+    assert rotation_error_deg(est.R, gt.R) < 0.5
+    assert direction_error_deg(est.t, gt.t) < 1.0
+    assert len(model.points_xyz) > 0.5 * len(scene.common(0, 3))
+    assert all(len(tr) == 2 for tr in model.tracks)
