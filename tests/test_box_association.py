@@ -127,12 +127,6 @@ def test_instances_and_features_combine():
     assert bm.source == "instances"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="associate_boxes zeroes the scores of declared pairs but then accepts any assigned pair with "
-    "support >= min_support and score >= min_score; with min_score=0 the Hungarian step reassigns a "
-    "declared box to another box (the zeroed row still has raw support) and overwrites the instance pair",
-)
 def test_declared_instances_survive_min_score_zero():
     b1 = _boxes([0, 20], ["cup", None])
     b2 = _boxes([0, 20, 40], [None, "cup", None])

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from prago_cli.features import (
+    SIFT_UPSCALE_OFFSET_PX,
     FeaturesConfig,
     MatchingConfig,
     _root_sift,
@@ -240,15 +241,16 @@ def test_integer_translation_keypoints_shift_exactly(textured_pair, tmp_path):
 
 
 def test_keypoints_are_opencv_keypoints_plus_half(textured_pair):
-    """prago pixels = OpenCV SIFT positions + 0.5 at full resolution (the documented shift)."""
+    """prago pixels = OpenCV SIFT positions + 0.5 (pixel origin) - 0.25 (SIFT's upscaling offset)."""
     img, _, f1, _, _ = textured_pair
     cfg = FeaturesConfig()
     sift = cv2.SIFT_create(nfeatures=cfg.max_num_features, contrastThreshold=cfg.contrast_threshold, edgeThreshold=cfg.edge_threshold)
     kps = sift.detect(img, None)
     xy = np.array([k.pt for k in kps], dtype=np.float64)
     assert len(xy) == len(f1)
-    np.testing.assert_allclose(np.sort(f1.keypoints[:, 0]), np.sort(xy[:, 0] + 0.5), atol=1e-4)
-    np.testing.assert_allclose(np.sort(f1.keypoints[:, 1]), np.sort(xy[:, 1] + 0.5), atol=1e-4)
+    shift = 0.5 - SIFT_UPSCALE_OFFSET_PX
+    np.testing.assert_allclose(np.sort(f1.keypoints[:, 0]), np.sort(xy[:, 0] + shift), atol=1e-4)
+    np.testing.assert_allclose(np.sort(f1.keypoints[:, 1]), np.sort(xy[:, 1] + shift), atol=1e-4)
 
 
 def test_downscaling_keeps_full_resolution_coordinates(textured_pair, tmp_path):
@@ -278,11 +280,6 @@ def test_blob_centres_within_a_third_of_a_pixel(tmp_path):
     assert np.all(np.abs(np.median(off, axis=0)) < 0.3)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="extract_one creates cv2.SIFT without enable_precise_upscale: OpenCV's 2x upsampled first octave "
-    "maps x to 2x, so every keypoint is biased by +0.25 px (in x and y) w.r.t. the image content",
-)
 def test_blob_centres_are_unbiased(tmp_path):
     rng = np.random.default_rng(3)
     img, pts = _blobs(rng, 320, 240)
@@ -291,12 +288,6 @@ def test_blob_centres_are_unbiased(tmp_path):
     assert np.all(np.abs(np.median(off, axis=0)) < 0.1)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="extract_one maps downscaled keypoints back with one scale for both axes, but cv2.resize rounds "
-    "each side: for a 1000x999 image and max_image_size=500 the y scale is 500/999, not 0.5, so y "
-    "coordinates drift by ~1 px from top to bottom",
-)
 def test_downscaling_with_rounded_sides_has_no_drift(tmp_path):
     rng = np.random.default_rng(4)
     img, pts = _blobs(rng, 1000, 999, step=50, sigma=4.0)

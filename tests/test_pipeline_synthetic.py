@@ -47,7 +47,7 @@ def _run(inputs, cfg: RunConfig, component=None, edges=None):
     component = component or graph.components[0]
     edges = edges if edges is not None else graph.edges
     timer = _Timer(None)
-    model = reconstruct_component(component, edges, pairs, matches, scene.cameras, sf.features, normalised, cfg, timer)
+    model = reconstruct_component(component, edges, [], pairs, matches, scene.cameras, sf.features, normalised, cfg, timer)
     return model, timer, graph
 
 

@@ -303,12 +303,6 @@ def test_translation_given_rotation_exact(known_rotation, seed):
     assert t1 is None and m1.shape == (1,) and not m1.any()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="translation_given_rotation flips t when most inliers triangulate behind a camera and then takes "
-    "~depth_ok as the new cheirality mask: correspondences that triangulate behind one camera and in front "
-    "of the other (mixed signs) become inliers, depending on the sign of the sampled candidate (the seed)",
-)
 def test_translation_given_rotation_inliers_are_in_front(known_rotation):
     scene, x1, x2 = known_rotation
     rng = np.random.default_rng(0)

@@ -61,7 +61,7 @@ def test_no_bridging_leaves_weak_cameras_out():
 
 def test_strong_min_inliers_zero_keeps_every_candidate():
     pairs = _pairs(_pair(0, 1, 50), _pair(1, 2, 4), _pair(0, 2, 3), _pair(0, 3, 7, status="few_inliers"))
-    g = build_view_graph(4, pairs, ViewGraphConfig(strong_min_inliers=0))
+    g = build_view_graph(4, pairs, ViewGraphConfig(strong_min_inliers=0, attach_min_inliers=0))
     assert g.edges == [(0, 1), (0, 2), (1, 2)] and g.weak_edges == []
     assert 3 in g.left_out
 
@@ -85,7 +85,7 @@ def test_left_out_reasons():
         _pair(0, 4, 0, status="few_boxes", boxes=1),
         _pair(1, 5, 0, status="ransac_failed"),
     )
-    g = build_view_graph(7, pairs)
+    g = build_view_graph(7, pairs, ViewGraphConfig(attach_min_inliers=10))
     assert g.components == [[0, 1]]
     assert g.left_out[2] == "too few matched boxes with every other image (best: 2)"
     assert g.left_out[3] == "no box matched with any other image"
@@ -116,15 +116,24 @@ def test_edge_arrays_local_indices(rng):
     assert idx.shape == (0, 2) and Rs.shape == (0, 3, 3) and ts.shape == (0, 3) and w.shape == (0,)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="build_view_graph gives images of components dropped by min_component_size the reason "
-    "'no pair with enough 5-point inliers (best: N)' even when their pair is a strong 'ok' edge; "
-    "the real reason (component smaller than min_component_size) is never reported",
-)
 def test_left_out_reason_for_a_too_small_component():
     pairs = _pairs(_pair(0, 1, 50), _pair(1, 2, 50), _pair(3, 4, 80))
     g = build_view_graph(5, pairs, ViewGraphConfig(min_component_size=3))
     assert g.components == [[0, 1, 2]]
     assert set(g.left_out) == {3, 4}
     assert "5-point inliers" not in g.left_out[3]
+
+
+def test_attach_tier_joins_what_is_still_apart_through_every_rough_pair():
+    # {0,1} and {2,3} are solid; no candidate links them; two rough pairs do, one rough pair is inside
+    pairs = _pairs(
+        _pair(0, 1, 80), _pair(2, 3, 80),
+        _pair(1, 2, 8, status="few_inliers"), _pair(0, 3, 7, status="few_inliers"),
+        _pair(2, 4, 5, status="few_inliers"),  # below the floor: camera 4 stays out
+    )
+    g = build_view_graph(5, pairs, ViewGraphConfig(attach_min_inliers=6))
+    assert g.attach_edges == [(1, 2), (0, 3)]  # strongest first, both kept for the averaging to judge
+    assert g.components == [[0, 1, 2, 3]]
+    assert 4 in g.left_out
+    off = build_view_graph(5, pairs, ViewGraphConfig(attach_min_inliers=0))
+    assert off.attach_edges == [] and off.components == [[0, 1], [2, 3]]

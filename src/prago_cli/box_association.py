@@ -89,7 +89,10 @@ def associate_boxes(
             score[list(chosen.keys()), :] = 0.0
             score[:, list(chosen.values())] = 0.0
         rows, cols = linear_sum_assignment(-score)
+        fixed1, fixed2 = set(chosen), set(chosen.values())
         for a, b in zip(rows, cols):
+            if a in fixed1 or b in fixed2:  # a declared pair is never reassigned
+                continue
             if support[a, b] >= cfg.min_support and score[a, b] >= cfg.min_score:
                 chosen[int(a)] = int(b)
 

@@ -23,7 +23,8 @@ from prago_cli.types import CameraSpec, ImageFeatures, ImageInfo, ModelResult
 class BundleAdjustConfig:
     enabled: bool = False  # run pycolmap's bundle adjustment on each model (prago run --bundle-adjust)
     refine_intrinsics: str = "auto"  # auto: refine focal (and k) only where intrinsics were guessed | yes | no
-    rounds: int = 2  # BA, filter observations, BA again
+    rounds: int = 2  # per BA: robust BA, filter observations, plain BA
+    retriangulation_rounds: int = 1  # re-triangulate all pairs with the adjusted poses, then BA again
     max_reproj_error_px: float = 4.0  # observations above this are removed between rounds
     max_iterations: int = 100
 

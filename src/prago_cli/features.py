@@ -25,6 +25,9 @@ from prago_cli.types import ImageFeatures, ImageInfo
 Progress = Callable[[str, int, int], None]
 
 
+SIFT_UPSCALE_OFFSET_PX = 0.25
+
+
 @dataclass(frozen=True)
 class FeaturesConfig:
     max_num_features: int = 8000  # keep the strongest keypoints
@@ -52,12 +55,14 @@ def extract_one(image: ImageInfo, cfg: FeaturesConfig) -> ImageFeatures:
     """SIFT keypoints (prago pixels) and RootSIFT descriptors of one image."""
     gray, rgb = read_image(image.path)
     h, w = gray.shape
-    scale = 1.0
     if cfg.max_image_size and max(h, w) > cfg.max_image_size:
-        scale = cfg.max_image_size / float(max(h, w))
-        gray_small = cv2.resize(gray, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+        factor = cfg.max_image_size / float(max(h, w))
+        gray_small = cv2.resize(gray, (round(w * factor), round(h * factor)), interpolation=cv2.INTER_AREA)
     else:
         gray_small = gray
+    # each side is rounded on its own: scale the axes separately
+    sx = gray_small.shape[1] / float(w)
+    sy = gray_small.shape[0] / float(h)
     sift = cv2.SIFT_create(
         nfeatures=cfg.max_num_features, contrastThreshold=cfg.contrast_threshold, edgeThreshold=cfg.edge_threshold
     )
@@ -67,11 +72,16 @@ def extract_one(image: ImageInfo, cfg: FeaturesConfig) -> ImageFeatures:
             keypoints=np.zeros((0, 2)), descriptors=np.zeros((0, 128), np.float32),
             scales=np.zeros(0, np.float32), orientations=np.zeros(0, np.float32), colors=np.zeros((0, 3), np.uint8),
         )
-    xy_small = np.array([k.pt for k in kps], dtype=np.float64)
+    # OpenCV's SIFT builds its pyramid on a 2x upsampled image and maps back with x / 2 instead of
+    # (x + 0.5) / 2 - 0.5, which puts every keypoint 0.25 px right and down of its true place
+    # (measured: 0.252, 0.250 px on blobs). enable_precise_upscale=True removes the offset but also
+    # changes the keypoints, and measured worse on the TUM subsets (median 0.88 against 0.75 deg), so
+    # the offset is corrected here instead.
+    xy_small = np.array([k.pt for k in kps], dtype=np.float64) - SIFT_UPSCALE_OFFSET_PX
     # OpenCV pixel centres are at integers; rescale about pixel centres, then shift to prago pixels.
-    xy_cv = (xy_small + 0.5) / scale - 0.5
+    xy_cv = (xy_small + 0.5) / np.array([sx, sy]) - 0.5
     keypoints = opencv_to_colmap_pixels(xy_cv)
-    scales = np.array([k.size for k in kps], dtype=np.float32) / np.float32(scale)
+    scales = np.array([k.size for k in kps], dtype=np.float32) / np.float32(0.5 * (sx + sy))
     orientations = np.deg2rad(np.array([k.angle for k in kps], dtype=np.float32))
     xi = np.clip(np.round(xy_cv[:, 0]).astype(int), 0, w - 1)
     yi = np.clip(np.round(xy_cv[:, 1]).astype(int), 0, h - 1)

@@ -28,7 +28,7 @@ from prago_cli.translation_averaging import average_translations, edge_direction
 from prago_cli.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
 from prago_cli.two_view import estimate_all_pairs, normalise_keypoints, translation_given_rotation
 from prago_cli.types import CameraSpec, ImageBoxes, ImageFeatures, ImageInfo, ModelResult, PairGeometry, RunResult
-from prago_cli.view_graph import build_view_graph, edge_arrays
+from prago_cli.view_graph import _UnionFind, build_view_graph, edge_arrays
 
 Progress = Callable[[str, int, int], None]
 
@@ -66,6 +66,23 @@ class _Timer:
         return _Ctx()
 
 
+def _rough_images(component: list[int], solid_edges: list[tuple[int, int]]) -> list[int]:
+    """Images outside the largest part of the component that solid (non-attach) edges hold together."""
+    parts = sorted(_components_of(component, solid_edges), key=lambda c: (-len(c), c[0]))
+    return sorted(k for c in parts[1:] for k in c)
+
+
+def _components_of(nodes: list[int], edges: list[tuple[int, int]]) -> list[list[int]]:
+    local = {g: k for k, g in enumerate(nodes)}
+    uf = _UnionFind(len(nodes))
+    for a, b in edges:
+        uf.union(local[a], local[b])
+    groups: dict[int, list[int]] = {}
+    for g in nodes:
+        groups.setdefault(uf.find(local[g]), []).append(g)
+    return list(groups.values())
+
+
 def _matches_explained_score(component, matches, normalised, cameras, cfg: RunConfig):
     """Score of candidate rotations: putative matches of all pairs of the component that some translation
     explains once the relative rotation is fixed (2-point RANSAC, :func:`translation_given_rotation`)."""
@@ -86,9 +103,39 @@ def _matches_explained_score(component, matches, normalised, cameras, cfg: RunCo
     return score
 
 
+def triangulate_model(
+    component: list[int],
+    cam_from_world: dict[int, Rigid3],
+    seed_matches: dict[tuple[int, int], np.ndarray],
+    matches: dict[tuple[int, int], np.ndarray],
+    cameras: list[CameraSpec],
+    features: list[ImageFeatures],
+    normalised: list[np.ndarray],
+    cfg: RunConfig,
+) -> tuple[np.ndarray, list[np.ndarray], np.ndarray, int, int]:
+    """Tracks and points of one model with its poses fixed.
+
+    ``seed_matches`` (the pairs' verified inliers) always take part; with
+    ``reverify_all_pairs`` the putative matches of every pair are re-verified against the poses too.
+    Returns (points, tracks, reprojection errors, ambiguous tracks dropped, tracks built).
+    """
+    comp = set(component)
+    track_matches = {p: m for p, m in seed_matches.items() if p[0] in comp and p[1] in comp}
+    if cfg.triangulation.reverify_all_pairs:
+        focals = [c.mean_focal for c in cameras]
+        inside = {p: m for p, m in matches.items() if p[0] in comp and p[1] in comp}
+        verified = verify_matches_with_poses(inside, normalised, cam_from_world, focals, cfg.triangulation.max_epipolar_error_px)
+        for p, m in verified.items():
+            track_matches[p] = np.unique(np.concatenate([track_matches[p], m]), axis=0) if p in track_matches else m
+    tracks, ambiguous = build_tracks([len(f) for f in features], track_matches)
+    xyz, kept, errors = triangulate_tracks(tracks, cameras, [f.keypoints for f in features], normalised, cam_from_world, cfg.triangulation)
+    return xyz, kept, errors, ambiguous, len(tracks)
+
+
 def reconstruct_component(
     component: list[int],
     edges: list[tuple[int, int]],
+    attach_edges: list[tuple[int, int]],
     pairs: dict[tuple[int, int], PairGeometry],
     matches: dict[tuple[int, int], np.ndarray],
     cameras: list[CameraSpec],
@@ -103,12 +150,14 @@ def reconstruct_component(
     local = {g: k for k, g in enumerate(component)}
     # every verified pair of the component: robust averaging down-weights the wrong weak ones, and a
     # spanning tree with few cycles fixes rotations but leaves translations floppy
+    graph_edges = [e for e in edges if e[0] in comp and e[1] in comp]
     cand = sorted(p for p, g in pairs.items() if g.status == "ok" and p[0] in comp and p[1] in comp)
-    ra_edges = cand if cfg.rotation.edges == "candidates" else [e for e in edges if e[0] in comp and e[1] in comp]
+    ra_edges = sorted(set(cand) | set(graph_edges)) if cfg.rotation.edges == "candidates" else graph_edges
     idx, R_rel, t_rel, w = edge_arrays(component, ra_edges, pairs)
     with timer.stage("rotation_averaging"):
         score = _matches_explained_score(component, matches, normalised, cameras, cfg)
         R_abs = average_rotations(n, idx, R_rel, w, cfg.rotation, seed=cfg.seed, score=score)
+    attach = set(attach_edges)
     with timer.stage("translation_averaging"):
         # With the global rotations fixed, re-estimate every pair's translation direction (2-point
         # RANSAC on all its putative matches): a pair whose 5-point rotation was wrong gets a wrong t
@@ -121,12 +170,23 @@ def reconstruct_component(
             focal = 0.5 * (cameras[i].mean_focal + cameras[j].mean_focal)
             t, inl = translation_given_rotation(normalised[i][m[:, 0]], normalised[j][m[:, 1]], R_ij, focal,
                                                 cfg.two_view.threshold_px * 2.0, seed=cfg.seed + i * 131 + j)
-            if t is None or inl.sum() < cfg.two_view.min_inliers:
+            need = cfg.two_view.min_inliers if (i, j) not in attach else min(cfg.two_view.min_inliers, cfg.view_graph.attach_min_inliers)
+            if t is None or inl.sum() < need:
                 continue
             t_pairs.append((local[i], local[j]))
             t_dirs.append(t)
             t_w.append(float(inl.sum()))
             t_inliers[(i, j)] = m[inl]
+        # a camera reached by no re-estimated direction keeps its view-graph edges' 5-point directions
+        uf = _UnionFind(n)
+        for a, b in t_pairs:
+            uf.union(a, b)
+        for e in graph_edges:
+            a, b = local[e[0]], local[e[1]]
+            if uf.union(a, b):
+                t_pairs.append((a, b))
+                t_dirs.append(pairs[e].cam2_from_cam1.t)
+                t_w.append(float(pairs[e].num_inliers))
         t_idx = np.array(t_pairs, dtype=np.int64).reshape(-1, 2)
         v = edge_directions(R_abs, t_idx, np.array(t_dirs).reshape(-1, 3))
         centres = average_translations(n, t_idx, v, np.array(t_w), cfg.translation, seed=cfg.seed)
@@ -143,17 +203,9 @@ def reconstruct_component(
                 centres, positioned_with_points = refined, True
     cam_from_world = {g: Rigid3(R_abs[k], -R_abs[k] @ centres[k]) for k, g in enumerate(component)}
     with timer.stage("triangulation"):
-        if cfg.triangulation.reverify_all_pairs:
-            focals = [c.mean_focal for c in cameras]
-            inside = {p: m for p, m in matches.items() if p[0] in comp and p[1] in comp}
-            track_matches = verify_matches_with_poses(inside, normalised, cam_from_world, focals, cfg.triangulation.max_epipolar_error_px)
-            for e in edges:  # the 5-point inliers of the edges always take part
-                if e[0] in comp and e[1] in comp:
-                    track_matches[e] = np.unique(np.concatenate([track_matches.get(e, np.zeros((0, 2), np.int64)), pairs[e].inlier_matches]), axis=0)
-        else:
-            track_matches = {e: pairs[e].inlier_matches for e in edges if e[0] in comp and e[1] in comp}
-        tracks, ambiguous = build_tracks([len(f) for f in features], track_matches)
-        xyz, kept, errors = triangulate_tracks(tracks, cameras, [f.keypoints for f in features], normalised, cam_from_world, cfg.triangulation)
+        seeds = {e: pairs[e].inlier_matches for e in graph_edges}
+        seeds.update({e: m for e, m in t_inliers.items() if e not in seeds})
+        xyz, kept, errors, ambiguous, num_tracks = triangulate_model(component, cam_from_world, seeds, matches, cameras, features, normalised, cfg)
     rgb = np.array([features[int(t[0, 0])].colors[int(t[0, 1])] for t in kept], dtype=np.uint8).reshape(-1, 3)
     stats = {
         "num_images": n,
@@ -161,7 +213,8 @@ def reconstruct_component(
         "num_translation_edges": int(len(t_idx)),
         "weakly_constrained_images": [component[k] for k in weakly_constrained(n, t_idx)],
         "positioned_with_points": positioned_with_points,
-        "num_tracks": len(tracks),
+        "roughly_registered_images": _rough_images(component, [e for e in graph_edges if e not in attach]),
+        "num_tracks": num_tracks,
         "num_ambiguous_tracks": int(ambiguous),
         "num_points3D": int(len(xyz)),
         "mean_track_length": float(np.mean([len(t) for t in kept])) if kept else 0.0,
@@ -239,16 +292,10 @@ def run(
     normalised = [normalise_keypoints(cameras[k], features[k].keypoints) if k in set(active) else np.zeros((0, 2)) for k in range(len(images))]
     models: list[ModelResult] = []
     for comp in graph.components:
-        models.append(reconstruct_component(comp, graph.edges, pairs, matches, cameras, features, normalised, cfg, timer))
+        models.append(reconstruct_component(comp, graph.edges, graph.attach_edges, pairs, matches, cameras, features, normalised, cfg, timer))
     if cfg.bundle_adjust.enabled:
-        from prago_cli.bundle_adjustment import bundle_adjust_model
-
         with timer.stage("bundle_adjustment"):
-            adjusted = []
-            for m in models:
-                m, cameras = bundle_adjust_model(m, images, cameras, features, cfg.bundle_adjust)
-                adjusted.append(m)
-            models = adjusted
+            models, cameras = _bundle_adjust(models, images, cameras, features, pairs, matches, normalised, cfg)
     models.sort(key=lambda m: (-len(m.image_ids), m.image_ids[0]))
     counts["num_models"] = len(models)
     counts["num_registered_images"] = int(sum(len(m.image_ids) for m in models))
@@ -257,6 +304,24 @@ def run(
         images=images, cameras=cameras, features=features, pairs=pairs, models=models, left_out=left_out,
         stats=counts, timings=timer.timings, config=cfg.to_dict(), warnings=warnings,
     )
+
+
+def _bundle_adjust(models, images, cameras, features, pairs, matches, normalised, cfg: RunConfig):
+    """BA, then re-triangulate all pairs with the refined poses (as a global mapper does), then BA again."""
+    from prago_cli.bundle_adjustment import bundle_adjust_model
+
+    out = []
+    for m in models:
+        for r in range(max(1, cfg.bundle_adjust.retriangulation_rounds + 1)):
+            m, cameras = bundle_adjust_model(m, images, cameras, features, cfg.bundle_adjust)
+            if r == cfg.bundle_adjust.retriangulation_rounds:
+                break
+            seeds = {e: pairs[e].inlier_matches for e in m.edges if e in pairs}
+            xyz, kept, errors, _, _ = triangulate_model(m.image_ids, m.cam_from_world, seeds, matches, cameras, features, normalised, cfg)
+            rgb = np.array([features[int(t[0, 0])].colors[int(t[0, 1])] for t in kept], dtype=np.uint8).reshape(-1, 3)
+            m = ModelResult(m.image_ids, m.cam_from_world, xyz, rgb, errors, kept, m.edges, dict(m.stats))
+        out.append(m)
+    return out, cameras
 
 
 def _counts(images: list[ImageInfo], active: list[int], features, matches, pairs, graph) -> dict:
@@ -269,6 +334,7 @@ def _counts(images: list[ImageInfo], active: list[int], features, matches, pairs
         "num_candidate_edges": int(sum(1 for g in pairs.values() if g.status == "ok")),
         "num_edges": len(graph.edges),
         "num_weak_edges": len(graph.weak_edges),
+        "num_attach_edges": len(graph.attach_edges),
         "num_components": len(graph.components),
         "pair_status": {s: int(sum(1 for g in pairs.values() if g.status == s)) for s in sorted({g.status for g in pairs.values()})},
     }

@@ -252,15 +252,16 @@ def translation_given_rotation(
     counts = (err < threshold_px).sum(1)
     k = int(np.argmax(counts))
     best_t, mask = cand[k], err[k] < threshold_px
-    # cheirality: most inliers must triangulate in front of both cameras
-    if best_t is not None and mask.any():
-        depth_ok = _positive_depth(Rigid3(R, best_t), x1[mask], x2[mask])
-        if depth_ok.mean() < 0.5:
-            best_t = -best_t
-            depth_ok = ~depth_ok
+    # cheirality: the sign of t is the one that puts most inliers in front of both cameras, and only
+    # the inliers in front under that sign are kept
+    if mask.any():
         inl_idx = np.flatnonzero(mask)
+        front = _positive_depth(Rigid3(R, best_t), x1[mask], x2[mask])
+        front_flipped = _positive_depth(Rigid3(R, -best_t), x1[mask], x2[mask])
+        if front_flipped.sum() > front.sum():
+            best_t, front = -best_t, front_flipped
         mask = np.zeros(N, dtype=bool)
-        mask[inl_idx[depth_ok]] = True
+        mask[inl_idx[front]] = True
     return best_t, mask
 
 

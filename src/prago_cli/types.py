@@ -104,7 +104,7 @@ class BoxMatches:
     """Matched boxes of an image pair ``(i, j)``."""
 
     pairs: np.ndarray  # (L, 2) int: box index in image i, box index in image j
-    support: np.ndarray  # (L,) int: feature matches inside both boxes (0 for declared instances)
+    support: np.ndarray  # (L,) int: feature matches inside both boxes (also for declared instances)
     source: str = "features"  # "features" | "instances"
 
     def __len__(self) -> int:

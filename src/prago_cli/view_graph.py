@@ -6,7 +6,9 @@ Weakly supported pairs are often wrong by tens of degrees (repeated structure, s
 the graph is built in two tiers: every candidate with at least ``strong_min_inliers`` inliers, then,
 strongest first, the weaker candidates that join two components of the graph so far (as Kruskal's
 algorithm would): they attach cameras that no strong edge reaches without letting weak edges vote
-where strong ones already decide. ``strong_min_inliers = 0`` keeps every candidate.
+where strong ones already decide. ``strong_min_inliers = 0`` keeps every candidate. A last tier
+attaches what is still apart through pairs with only a handful of inliers (the paper keeps every
+pair with 3 matched boxes; these poses are rough, and are reported as such).
 
 Entry point: :func:`build_view_graph`.
 """
@@ -24,6 +26,7 @@ from prago_cli.types import PairGeometry
 class ViewGraphConfig:
     strong_min_inliers: int = 30  # candidates with this many inliers are always edges
     bridge_weak_edges: bool = True  # weaker candidates join components (strongest first)
+    attach_min_inliers: int = 6  # last tier: pairs with this many 5-point inliers attach what is still apart (0: off)
     min_component_size: int = 2  # smaller components are not reconstructed
 
 
@@ -34,25 +37,35 @@ class ViewGraph:
     edges: list[tuple[int, int]]
     components: list[list[int]]  # image indices, sorted, largest component first
     weak_edges: list[tuple[int, int]] = field(default_factory=list)  # bridging edges below the strong tier
+    attach_edges: list[tuple[int, int]] = field(default_factory=list)  # last-tier edges (below min_inliers)
     left_out: dict[int, str] = field(default_factory=dict)  # image index -> reason
 
 
-def _components(n: int, edges: list[tuple[int, int]]) -> list[list[int]]:
-    parent = list(range(n))
+class _UnionFind:
+    def __init__(self, n: int):
+        self.parent = list(range(n))
 
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
+    def find(self, a: int) -> int:
+        while self.parent[a] != a:
+            self.parent[a] = self.parent[self.parent[a]]
+            a = self.parent[a]
         return a
 
+    def union(self, a: int, b: int) -> bool:
+        ra, rb = self.find(a), self.find(b)
+        if ra == rb:
+            return False
+        self.parent[max(ra, rb)] = min(ra, rb)
+        return True
+
+
+def _components(n: int, edges: list[tuple[int, int]]) -> list[list[int]]:
+    uf = _UnionFind(n)
     for i, j in edges:
-        ri, rj = find(i), find(j)
-        if ri != rj:
-            parent[max(ri, rj)] = min(ri, rj)
+        uf.union(i, j)
     groups: dict[int, list[int]] = {}
     for k in range(n):
-        groups.setdefault(find(k), []).append(k)
+        groups.setdefault(uf.find(k), []).append(k)
     return sorted(groups.values(), key=lambda g: (-len(g), g[0]))
 
 
@@ -60,44 +73,57 @@ def build_view_graph(
     n: int, pairs: dict[tuple[int, int], PairGeometry], cfg: ViewGraphConfig = ViewGraphConfig(),
     active: list[int] | None = None,
 ) -> ViewGraph:
-    """Select edges and split into components; ``active`` lists the images that took part (default all)."""
+    """Select edges and split into components; ``active`` lists the images that took part (default all).
+
+    Tiers: (1) candidates with ``strong_min_inliers``; (2) weaker candidates that join components,
+    strongest first; (3) pairs that passed box matching but have fewer than ``TwoViewConfig.min_inliers``
+    (and at least ``attach_min_inliers``) 5-point inliers: *all* such pairs between components that
+    are still apart join the graph, so that rotation averaging's hypothesis scoring, not the inlier
+    count alone, picks between them. Images reached only through tier 3 are registered with a rough
+    pose; ``attach_edges`` lists those edges so the caller can report them.
+    """
     active_set = set(range(n)) if active is None else set(active)
-    cands = [g for g in pairs.values() if g.status == "ok" and g.i in active_set and g.j in active_set]
+    usable = [g for g in pairs.values() if g.i in active_set and g.j in active_set]
+    cands = [g for g in usable if g.status == "ok"]
     strong = [g for g in cands if g.num_inliers >= cfg.strong_min_inliers]
     weak = sorted((g for g in cands if g.num_inliers < cfg.strong_min_inliers), key=lambda g: (-g.num_inliers, g.i, g.j))
     edges = [g.pair for g in sorted(strong, key=lambda g: g.pair)]
+    uf = _UnionFind(n)
+    for i, j in edges:
+        uf.union(i, j)
     weak_edges: list[tuple[int, int]] = []
     if cfg.bridge_weak_edges:
-        parent = list(range(n))
-
-        def find(a: int) -> int:
-            while parent[a] != a:
-                parent[a] = parent[parent[a]]
-                a = parent[a]
-            return a
-
-        for i, j in edges:
-            parent[find(i)] = find(j)
         for g in weak:
-            ri, rj = find(g.i), find(g.j)
-            if ri != rj:
-                parent[ri] = rj
+            if uf.union(g.i, g.j):
                 weak_edges.append(g.pair)
-    edges = sorted(edges + weak_edges)
-    comps = [c for c in _components(n, edges) if len(c) >= cfg.min_component_size and set(c) <= active_set]
+    attach_edges: list[tuple[int, int]] = []
+    if cfg.attach_min_inliers > 0:
+        rough = [g for g in usable if g.status == "few_inliers" and g.num_inliers >= cfg.attach_min_inliers]
+        # decide every component pair on the state before this tier, so each gets all its links
+        roots = {k: uf.find(k) for k in range(n)}
+        for g in sorted(rough, key=lambda g: (-g.num_inliers, g.i, g.j)):
+            if roots[g.i] != roots[g.j]:
+                attach_edges.append(g.pair)
+                uf.union(g.i, g.j)
+    edges = sorted(edges + weak_edges + attach_edges)
+    all_comps = [c for c in _components(n, edges) if set(c) <= active_set]
+    comps = [c for c in all_comps if len(c) >= cfg.min_component_size]
     in_model = {k for c in comps for k in c}
     left_out: dict[int, str] = {}
     for k in sorted(active_set - in_model):
         mine = [g for g in pairs.values() if k in (g.i, g.j)]
         best_boxes = max((len(g.box_matches) for g in mine), default=0)
         best_inl = max((g.num_inliers for g in mine), default=0)
-        if not mine or best_boxes == 0:
+        size = next((len(c) for c in all_comps if k in c), 1)
+        if size > 1:
+            left_out[k] = f"in a component of {size} images, below the minimum of {cfg.min_component_size}"
+        elif not mine or best_boxes == 0:
             left_out[k] = "no box matched with any other image"
         elif all(g.status == "few_boxes" for g in mine):
             left_out[k] = f"too few matched boxes with every other image (best: {best_boxes})"
         else:
             left_out[k] = f"no pair with enough 5-point inliers (best: {best_inl})"
-    return ViewGraph(edges=edges, components=comps, weak_edges=weak_edges, left_out=left_out)
+    return ViewGraph(edges=edges, components=comps, weak_edges=weak_edges, attach_edges=attach_edges, left_out=left_out)
 
 
 def edge_arrays(

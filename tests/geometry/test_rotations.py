@@ -84,12 +84,6 @@ def test_so3_round_trip_near_pi(rng, eps):
     _check_near_pi(rng, eps, tol=1e-6)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="so3_log loses accuracy for angles within ~1e-6..1e-4 of pi: it switches to the symmetric-part "
-    "formula only when sin(theta) <= 1e-6, and just above that theta / (2 sin(theta)) amplifies the arccos "
-    "error (about 1.5e-3 rad at pi - 1.5e-6, 2e-5 rad at pi - 1e-5)",
-)
 @pytest.mark.parametrize("eps", [1.5e-6, 3e-6, 1e-5])
 def test_so3_round_trip_just_above_the_near_pi_switch(rng, eps):
     _check_near_pi(rng, eps, tol=1e-7)

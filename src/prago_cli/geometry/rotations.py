@@ -35,32 +35,36 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> axis-angle vectors (..., 3), angle in [0, pi]."""
+    """Rotation matrices (..., 3, 3) -> axis-angle vectors (..., 3), angle in [0, pi].
+
+    The angle comes from ``atan2(|v|/2, (tr - 1)/2)`` (``v`` the antisymmetric part), accurate over the
+    whole range where ``arccos`` of the trace loses digits near 0 and pi; close to pi the axis is taken
+    from the symmetric part instead.
+    """
     R = np.asarray(R, dtype=float)
     tr = np.trace(R, axis1=-2, axis2=-1)
-    cos = np.clip((tr - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
     v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    sin = np.sin(theta)
+    sin2 = np.linalg.norm(v, axis=-1)  # 2 sin(theta)
+    cos = (tr - 1.0) / 2.0
+    theta = np.arctan2(sin2 / 2.0, cos)
     out = np.empty(R.shape[:-2] + (3,))
-    normal = sin > 1e-6
-    scale = np.where(normal, theta / (2.0 * np.where(normal, sin, 1.0)), 0.5)
+    small = sin2 < 1e-12
+    scale = np.where(small, 0.5, theta / np.where(small, 1.0, sin2))
     out[...] = v * scale[..., None]
-    # Near pi the antisymmetric part vanishes: recover the axis from the symmetric part.
-    near_pi = (~normal) & (cos < 0)
+    # Near pi the antisymmetric part carries no usable axis: recover it from the symmetric part.
+    near_pi = (theta > np.pi - 1e-3)
     if np.any(near_pi):
         Rp = R[near_pi]
         th = theta[near_pi]
+        vk_all = v[near_pi]
         B = (Rp + np.swapaxes(Rp, -1, -2)) / 2.0 - np.eye(3) * np.cos(th)[:, None, None]
-        B = B / (1.0 - np.cos(th))[:, None, None]
+        B = B / (1.0 - np.cos(th))[:, None, None]  # = a a^T for axis a
         axes = np.empty((Rp.shape[0], 3))
         for k in range(Rp.shape[0]):
             d = np.diag(B[k])
             c = int(np.argmax(d))
-            a = B[k][:, c] / np.sqrt(max(d[c], 1e-12))
-            # fix the sign with the (small) antisymmetric part when it is informative
-            vk = v[near_pi][k]
-            if np.dot(a, vk) < 0:
+            a = B[k][:, c] / np.sqrt(max(d[c], 1e-300))
+            if np.dot(a, vk_all[k]) < 0:  # the antisymmetric part still fixes the sign where informative
                 a = -a
             axes[k] = a / np.linalg.norm(a)
         out[near_pi] = axes * th[:, None]
