@@ -1,8 +1,8 @@
 """Optional final stage (``prago run --bundle-adjust``): pycolmap's bundle adjustment on each model.
 
-Round 1 uses a robust (Cauchy, 1 px) loss so that wrong observations do not drag the poses; the
-observations that still reproject worse than ``max_reproj_error_px`` are then removed, and round 2
-refines with a plain squared loss. Intrinsics are refined only where prago had to guess them
+Round 1 uses a robust (Cauchy, 1 px) loss so that wrong observations do not drag the poses; after
+each round the observations that reproject worse than ``max_reproj_error_px`` are removed, and
+round 2 refines with a plain squared loss. Intrinsics are refined only where prago had to guess them
 (``refine_intrinsics="auto"``): user-given or EXIF intrinsics stay fixed, as ``colmap mapper`` users
 fixing known cameras expect.
 
@@ -29,39 +29,41 @@ class BundleAdjustConfig:
     max_iterations: int = 100
 
 
-def observation_errors(rec) -> dict[int, np.ndarray]:
-    """Reprojection error (pixels) of every observation of every point: point3D id -> (L,) errors."""
-    out: dict[int, np.ndarray] = {}
-    for pid, p in rec.points3D.items():
-        errs = []
-        for e in p.track.elements:
-            img = rec.image(e.image_id)
-            cam = rec.camera(img.camera_id)
-            xc = img.cam_from_world() * p.xyz
-            if xc[2] <= 1e-9:
-                errs.append(np.inf)
-                continue
-            uv = cam.img_from_cam(np.asarray(xc, dtype=np.float64)[None])[0]
-            errs.append(float(np.linalg.norm(uv - img.points2D[e.point2D_idx].xy)))
-        out[pid] = np.array(errs)
-    return out
-
-
-def filter_observations(rec, max_error_px: float) -> int:
-    """Delete observations above the threshold (and points left with fewer than 2); returns how many went."""
-    removed = 0
-    for pid, errs in observation_errors(rec).items():
-        p = rec.points3D[pid]
-        elems = list(p.track.elements)
-        bad = [e for e, err in zip(elems, errs) if not err <= max_error_px]
-        if len(elems) - len(bad) < 2:
-            removed += len(elems)
-            rec.delete_point3D(pid)
-            continue
-        for e in bad:
-            rec.delete_observation(e.image_id, e.point2D_idx)
-            removed += 1
-    return removed
+def filter_observations(
+    model: ModelResult, cameras: list[CameraSpec], features: list[ImageFeatures], max_error_px: float
+) -> tuple[ModelResult, int]:
+    """Drop observations that reproject worse than ``max_error_px`` or lie behind their camera, and
+    points left with fewer than 2. Returns the filtered model and the number of observations removed."""
+    if not model.tracks:
+        return model, 0
+    lengths = np.array([len(t) for t in model.tracks])
+    obs = np.concatenate(model.tracks)  # (O, 2) image, keypoint
+    pt = np.repeat(np.arange(len(model.tracks)), lengths)
+    err = np.full(len(obs), np.inf)
+    for k in np.unique(obs[:, 0]):
+        sel = np.flatnonzero(obs[:, 0] == k)
+        pose = model.cam_from_world[int(k)]
+        xc = model.points_xyz[pt[sel]] @ pose.R.T + pose.t
+        front = xc[:, 2] > 1e-9
+        if front.any():
+            uv = np.asarray(cameras[int(k)].to_pycolmap().img_from_cam(xc[front]))
+            err[sel[front]] = np.linalg.norm(uv - features[int(k)].keypoints[obs[sel[front], 1]], axis=1)
+    good = err <= max_error_px
+    keep_pt = np.bincount(pt[good], minlength=len(model.tracks)) >= 2
+    tracks, xyz, rgb, errs = [], [], [], []
+    for p in np.flatnonzero(keep_pt):
+        m = good[pt == p]
+        tracks.append(model.tracks[p][m])
+        xyz.append(model.points_xyz[p])
+        rgb.append(model.points_rgb[p])
+        errs.append(float(err[pt == p][m].mean()))
+    removed = int(len(obs) - sum(len(t) for t in tracks))
+    out = ModelResult(
+        image_ids=model.image_ids, cam_from_world=model.cam_from_world, points_xyz=np.array(xyz).reshape(-1, 3),
+        points_rgb=np.array(rgb, dtype=np.uint8).reshape(-1, 3), points_error=np.array(errs), tracks=tracks,
+        edges=model.edges, stats=dict(model.stats),
+    )
+    return out, removed
 
 
 def _options(cfg: BundleAdjustConfig, refine_intrinsics: bool, robust: bool):
@@ -95,25 +97,25 @@ def bundle_adjust_model(
         refine = any(not cameras[k].known for k in model.image_ids)
     else:
         refine = cfg.refine_intrinsics == "yes"
-    rec = model_to_reconstruction(model, images, cameras, features)
-    before = rec.compute_mean_reprojection_error()
+    before = float(model.points_error.mean()) if len(model.points_error) else 0.0
     removed = 0
+    out = model
     for r in range(max(1, cfg.rounds)):
+        rec = model_to_reconstruction(out, images, cameras, features)
         ba_config = pycolmap.BundleAdjustmentConfig()
         for image_id in rec.reg_image_ids():
             ba_config.add_image(image_id)
         ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)  # 7-dof gauge, as colmap's BA
         adjuster = pycolmap.create_default_bundle_adjuster(_options(cfg, refine, robust=(r == 0 and cfg.rounds > 1)), ba_config, rec)
         adjuster.solve()
-        if r < cfg.rounds - 1:
-            removed += filter_observations(rec, cfg.max_reproj_error_px)
-    removed += filter_observations(rec, cfg.max_reproj_error_px)
-    out = reconstruction_to_model(rec, model)
+        cameras = update_camera_specs(rec, cameras)
+        out, n_removed = filter_observations(reconstruction_to_model(rec, out), cameras, features, cfg.max_reproj_error_px)
+        removed += n_removed
     out.stats.update(
-        ba_mean_reprojection_error_before_px=float(before),
-        ba_mean_reprojection_error_after_px=float(rec.compute_mean_reprojection_error()),
+        ba_mean_reprojection_error_before_px=before,
+        ba_mean_reprojection_error_after_px=float(out.points_error.mean()) if len(out.points_error) else 0.0,
         ba_observations_removed=int(removed),
         ba_refined_intrinsics=bool(refine),
         num_points3D=int(len(out.points_xyz)),
     )
-    return out, update_camera_specs(rec, cameras)
+    return out, cameras

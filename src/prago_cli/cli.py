@@ -114,11 +114,12 @@ def main() -> None:
 @click.option("--threads", type=click.IntRange(1), default=2, show_default=True, help="Worker threads.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder (and database).")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
+@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Also draw the view graph and camera frusta of the largest model to this PNG (needs matplotlib: pip install prago[plot]).")
 @click.option("-v", "--verbose", count=True, help="More detail on stderr (-vv: also COLMAP's own logs).")
 @click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr.")
 def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params, cameras_file, clip_boxes, min_box_matches,
             keypoints, rotation_averaging, max_features, bundle_adjust, database, output_format, seed, threads, overwrite,
-            as_json, verbose, quiet) -> None:
+            as_json, plot, verbose, quiet) -> None:
     """Reconstruct IMAGES (a folder) with the objectness boxes in BOXES (prago-boxes/1 or COCO JSON)."""
     try:
         from prago_cli.config import RunConfig
@@ -133,6 +134,8 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
             raise OutputExistsError("database already exists (pass --overwrite to replace it)", path=database)
         if cameras_file is not None and not cameras_file.exists():
             raise InputError("cameras file not found", path=cameras_file)
+        if plot is not None:
+            _require_plotting()
         cfg = RunConfig(seed=seed, num_threads=threads).replace(
             boxes={"clip": clip_boxes},
             cameras={"camera_model": camera_model, "camera_params": params, "cameras_file": cameras_file},
@@ -143,7 +146,7 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
             rotation={"method": rotation_averaging},
             bundle_adjust={"enabled": bundle_adjust},
         )
-        summary = _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet)
+        summary = _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot)
     except Exception as err:  # noqa: BLE001 - every failure gets one line and an exit code
         _fail(err, verbose)
         return
@@ -151,7 +154,19 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
         click.echo(json.dumps(summary, indent=1, default=str))
 
 
-def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet) -> dict:
+def _require_plotting() -> None:
+    """Fail before any work when --plot cannot be served; the message names ``pip install prago[plot]``."""
+    from rich.markup import escape
+
+    from prago_cli.plots import PlotUnavailable, require_matplotlib
+
+    try:
+        require_matplotlib()
+    except PlotUnavailable as err:  # _fail prints with rich markup, which would swallow "[plot]"
+        raise PlotUnavailable(escape(err.message)) from None
+
+
+def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot=None) -> dict:
     from prago_cli.io.colmap_model import model_to_reconstruction, write_models
     from prago_cli.pipeline import run
     from prago_cli.report import run_summary
@@ -172,6 +187,10 @@ def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose
         write_database(database, result, overwrite=overwrite)
         summary["database"] = str(database)
     write_models(output, recs, summary, output_format=output_format, overwrite=overwrite)
+    if plot is not None:
+        from prago_cli.plots import plot_run
+
+        plot_run(result, plot)
     if not quiet:
         _render_run(console, result, summary, output, verbose)
     return summary
@@ -213,8 +232,9 @@ def _render_run(console, result, summary: dict, output: Path, verbose: int) -> N
 @click.option("--summary", is_flag=True, help="Over several PRED runs: the paper's table (median over graphs of the per-graph mean error, share of graphs below thresholds).")
 @click.option("--fold-translation", is_flag=True, help="Fold relative translation errors, min(e, 180 - e), for comparison with two-view benchmarks.")
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics, with their definitions, as JSON on stdout.")
+@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Also draw the per-camera rotation and position error histograms (natural and log) to this PNG (needs matplotlib: pip install prago[plot]).")
 @click.option("-v", "--verbose", count=True)
-def eval_cmd(pred: tuple[Path, ...], gt: Path, image_list, summary: bool, fold_translation: bool, as_json: bool, verbose: int) -> None:
+def eval_cmd(pred: tuple[Path, ...], gt: Path, image_list, summary: bool, fold_translation: bool, as_json: bool, plot, verbose: int) -> None:
     """Score the poses of PRED (a COLMAP model, or a folder of sub-models 0, 1, ...) against GT."""
     try:
         from prago_cli.evaluation import EvalConfig, evaluate_model_dir, summarize
@@ -223,6 +243,8 @@ def eval_cmd(pred: tuple[Path, ...], gt: Path, image_list, summary: bool, fold_t
         cfg = EvalConfig(fold_translation=fold_translation)
         if len(pred) > 1 and not summary:
             raise click.UsageError("several PRED folders need --summary")
+        if plot is not None:
+            _require_plotting()
         names_override = _read_image_list(image_list) if image_list else None
         results = []
         for p in pred:
@@ -231,6 +253,10 @@ def eval_cmd(pred: tuple[Path, ...], gt: Path, image_list, summary: bool, fold_t
         out: dict[str, Any] = summarize(results) if summary else results[0]
         if summary:
             out["runs"] = [{"path": str(p), **{k: r[k] for k in ("n_images", "n_registered", "rot_mean_deg", "rot_median_deg", "pos_mean_m", "pos_median_m")}} for p, r in zip(pred, results)]
+        if plot is not None:
+            from prago_cli.plots import plot_eval
+
+            plot_eval(results if summary else out, plot)
     except click.UsageError:
         raise
     except Exception as err:  # noqa: BLE001
@@ -299,3 +325,8 @@ def _render_eval(console, out: dict, summary: bool) -> None:
 
 def _num(v, unit: str = "") -> str:
     return "-" if v is None else f"{v:.3f}{unit}"
+
+
+from prago_cli.cli_tools import register as _register_tools  # noqa: E402 - the commands around the pipeline
+
+_register_tools(main)

@@ -1,0 +1,100 @@
+"""Shared helpers of the benchmark scripts (not part of the package)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+
+def require_shared_data(path: Path = SHARED_DATA) -> Path:
+    if not path.is_dir():
+        print(f"bench: {path} is absent: these benchmarks need the reference data sets of ../shared/data "
+              "(not part of this repository). Nothing was measured.", file=sys.stderr)
+        sys.exit(2)
+    return path
+
+
+def gt_intrinsics(dataset: Path) -> tuple[str, tuple[float, ...]]:
+    """Model and parameters of the first camera of a COLMAP text model (the sets share one camera)."""
+    for line in (dataset / "gt" / "cameras.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            parts = line.split()
+            return parts[1], tuple(float(x) for x in parts[4:])
+    raise ValueError(f"no camera in {dataset / 'gt' / 'cameras.txt'}")
+
+
+class RssSampler:
+    """Samples this process's resident set size every few ms; peak per labelled interval."""
+
+    def __init__(self, period_s: float = 0.005):
+        self.period_s = period_s
+        self.label = "start"
+        self.peaks: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    @staticmethod
+    def rss_mb() -> float:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+        return 0.0
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            r = self.rss_mb()
+            self.peaks[self.label] = max(self.peaks.get(self.label, 0.0), r)
+            time.sleep(self.period_s)
+
+    def __enter__(self) -> "RssSampler":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def set_label(self, label: str) -> None:
+        r = self.rss_mb()
+        self.peaks[self.label] = max(self.peaks.get(self.label, 0.0), r)
+        self.label = label
+
+
+def run_worker(args: list[str], timeout: float = 900.0) -> dict:
+    """Run ``bench/_worker.py`` in a fresh process (so peak memory is per run) and return its JSON."""
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "_worker.py"), *args], capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        return {"error": (proc.stderr.strip().splitlines() or ["failed"])[-1], "wall_s": wall}
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out["wall_s"] = wall
+    return out
+
+
+def link_subset(src_images: Path, names: list[str], dst: Path) -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        target = dst / n
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if not target.exists():
+            os.symlink((src_images / n).resolve(), target)
+    return dst
+
+
+def fmt(v, nd: int = 2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)

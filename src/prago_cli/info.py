@@ -1,0 +1,199 @@
+"""``prago info``: what this installation is made of, as a JSON-ready dict (nothing here prints).
+
+* ``versions``: prago and each dependency from package metadata (importing torch would cost 1.4 s), the
+  optional ``matplotlib`` (``pip install prago[plot]``) included;
+* ``weights``: the first folder holding ``manifest.json`` among ``$PRAGO_WEIGHTS_DIR``, the repository's
+  ``weights/`` (next to ``src/``) and the installed package data ``prago_cli/_weights``; each manifest
+  entry's file with its SHA-256 recomputed and compared, and the training card (``CARD.md`` or
+  ``README.md`` in that folder). ``status`` is ``"none found"`` when no folder has a manifest;
+* ``colmap``: the ``colmap`` binary on ``PATH`` and the version from the first line of ``colmap -h``;
+* ``threads``: ``os.cpu_count()``, OpenCV's thread count, and the worker threads prago uses by default.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from prago_cli import __version__
+
+WEIGHTS_ENV = "PRAGO_WEIGHTS_DIR"
+MANIFEST = "manifest.json"
+CARD_NAMES = ("CARD.md", "README.md")
+COLMAP_TIMEOUT_S = 10.0
+_OPTIONAL = ("matplotlib",)
+
+
+def collect_info() -> dict[str, Any]:
+    """Versions, weights, the ``colmap`` binary and thread counts (see the module docstring)."""
+    return {
+        "prago": __version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "executable": sys.executable,
+        "versions": versions(),
+        "weights": find_weights(),
+        "colmap": colmap_binary(),
+        "threads": threads(),
+    }
+
+
+def versions() -> dict[str, str]:
+    """prago's dependencies (as :func:`prago_cli.pipeline.versions`) plus the optional extras."""
+    from importlib import metadata
+
+    from prago_cli.pipeline import versions as pipeline_versions
+
+    out = dict(pipeline_versions())
+    for dist in _OPTIONAL:
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ weights
+
+
+def weights_search_path() -> list[tuple[str, Path]]:
+    """Where weights are looked for, in order: ``(origin, folder)``."""
+    out: list[tuple[str, Path]] = []
+    env = os.environ.get(WEIGHTS_ENV)
+    if env:
+        out.append((f"${WEIGHTS_ENV}", Path(env)))
+    here = Path(__file__).resolve().parent
+    out.append(("repository weights/", here.parents[1] / "weights"))
+    out.append(("package data prago_cli/_weights", here / "_weights"))
+    return out
+
+
+def find_weights() -> dict[str, Any]:
+    """The first weights folder with a manifest, its entries checked; ``status`` ok | mismatch | invalid | none found."""
+    searched = weights_search_path()
+    base = {"searched": [f"{origin}: {folder}" for origin, folder in searched]}
+    for origin, folder in searched:
+        manifest_path = folder / MANIFEST
+        if manifest_path.is_file():
+            return {**base, **_check_manifest(origin, folder, manifest_path)}
+    return {**base, "status": "none found", "dir": None, "entries": [], "card": None}
+
+
+def _check_manifest(origin: str, folder: Path, manifest_path: Path) -> dict[str, Any]:
+    out: dict[str, Any] = {"dir": str(folder), "origin": origin, "manifest": str(manifest_path),
+                           "card": _read_card(folder), "entries": []}
+    try:
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        entries = _manifest_entries(manifest)
+    except (OSError, ValueError) as err:
+        return {**out, "status": "invalid", "error": f"cannot read {MANIFEST}: {err}"}
+    for entry in entries:
+        out["entries"].append(_check_entry(folder, entry))
+    out["status"] = "ok" if out["entries"] and all(e["ok"] for e in out["entries"]) else "mismatch"
+    if not out["entries"]:
+        out["status"] = "invalid"
+        out["error"] = f"{MANIFEST} lists no weights"
+    return out
+
+
+def _manifest_entries(manifest: Any) -> list[dict[str, Any]]:
+    """Entries of a manifest: a list of objects, ``{"weights"|"networks"|"models": [...]}`` or
+    ``{name: {...}}``; each must have a ``file``."""
+    if isinstance(manifest, dict):
+        for key in ("weights", "networks", "models", "entries"):
+            if isinstance(manifest.get(key), list):
+                manifest = manifest[key]
+                break
+        else:
+            manifest = [{"name": name, **entry} for name, entry in manifest.items() if isinstance(entry, dict)]
+    if not isinstance(manifest, list) or not all(isinstance(e, dict) and isinstance(e.get("file"), str) for e in manifest):
+        raise ValueError("expected a list of entries, each an object with a 'file'")
+    return manifest
+
+
+def _check_entry(folder: Path, entry: dict[str, Any]) -> dict[str, Any]:
+    path = folder / entry["file"]
+    expected = entry.get("sha256")
+    info: dict[str, Any] = {
+        "name": entry.get("name", Path(entry["file"]).stem), "file": str(path),
+        "sha256_expected": expected, "sha256": None, "size_bytes": None, "ok": False,
+        **{k: entry[k] for k in ("format", "prago_min_version", "version") if k in entry},
+    }
+    if not path.is_file():
+        info["problem"] = "file missing"
+        return info
+    info["sha256"] = sha256_of(path)
+    info["size_bytes"] = path.stat().st_size
+    if not expected:
+        info["problem"] = "no sha256 in the manifest"
+    elif info["sha256"] != str(expected).lower():
+        info["problem"] = "checksum mismatch"
+    else:
+        info["ok"] = True
+    return info
+
+
+def sha256_of(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_card(folder: Path) -> dict[str, str] | None:
+    for name in CARD_NAMES:
+        path = folder / name
+        if path.is_file():
+            try:
+                return {"file": str(path), "text": path.read_text(encoding="utf-8", errors="replace")}
+            except OSError:
+                return None
+    return None
+
+
+# ------------------------------------------------------------------------------------------------ colmap, threads
+
+
+def colmap_binary(timeout_s: float = COLMAP_TIMEOUT_S) -> dict[str, Any]:
+    """``{"path", "version", "first_line"}`` of ``colmap`` on PATH (``path`` None when absent)."""
+    path = shutil.which("colmap")
+    if path is None:
+        return {"path": None, "version": None, "first_line": None}
+    try:
+        proc = subprocess.run([path, "-h"], capture_output=True, text=True, timeout=timeout_s,
+                              env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
+        text = (proc.stdout or "") + (proc.stderr or "")
+    except (OSError, subprocess.TimeoutExpired) as err:
+        return {"path": path, "version": None, "first_line": None, "error": f"colmap -h failed: {err}"}
+    first = next((line.strip() for line in text.splitlines() if line.strip()), "")
+    return {"path": path, "version": parse_colmap_version(first), "first_line": first}
+
+
+def parse_colmap_version(first_line: str) -> str | None:
+    """``"COLMAP 3.8 -- Structure-from-Motion ..."`` -> ``"3.8"``; None when there is no version."""
+    m = re.search(r"COLMAP\s+v?([0-9]+(?:\.[0-9]+)*(?:[-.][0-9A-Za-z]+)?)", first_line)
+    return m.group(1) if m else None
+
+
+def threads() -> dict[str, Any]:
+    from prago_cli.config import RunConfig
+
+    out: dict[str, Any] = {"cpu_count": os.cpu_count(), "prago_default": RunConfig().num_threads}
+    try:
+        import cv2
+
+        out["opencv"] = int(cv2.getNumThreads())
+    except ImportError:  # pragma: no cover - a dependency
+        out["opencv"] = None
+    if hasattr(os, "sched_getaffinity"):
+        out["available_to_process"] = len(os.sched_getaffinity(0))
+    return out
