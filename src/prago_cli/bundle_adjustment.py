@@ -23,7 +23,7 @@ from prago_cli.types import CameraSpec, ImageFeatures, ImageInfo, ModelResult
 class BundleAdjustConfig:
     enabled: bool = False  # run pycolmap's bundle adjustment on each model (prago run --bundle-adjust)
     refine_intrinsics: str = "auto"  # auto: refine focal (and k) only where intrinsics were guessed | yes | no
-    rounds: int = 2  # per BA: robust BA, filter observations, plain BA
+    rounds: int = 2  # solves per pass: robust (Cauchy) first, then plain; observations filtered after each
     retriangulation_rounds: int = 1  # re-triangulate all pairs with the adjusted poses, then BA again
     max_reproj_error_px: float = 4.0  # observations above this are removed between rounds
     max_iterations: int = 100
@@ -50,17 +50,17 @@ def filter_observations(
             err[sel[front]] = np.linalg.norm(uv - features[int(k)].keypoints[obs[sel[front], 1]], axis=1)
     good = err <= max_error_px
     keep_pt = np.bincount(pt[good], minlength=len(model.tracks)) >= 2
-    tracks, xyz, rgb, errs = [], [], [], []
+    bounds = np.r_[0, np.cumsum(lengths)]
+    tracks, errs = [], []
     for p in np.flatnonzero(keep_pt):
-        m = good[pt == p]
+        m = good[bounds[p] : bounds[p + 1]]
         tracks.append(model.tracks[p][m])
-        xyz.append(model.points_xyz[p])
-        rgb.append(model.points_rgb[p])
-        errs.append(float(err[pt == p][m].mean()))
+        errs.append(float(err[bounds[p] : bounds[p + 1]][m].mean()))
+    xyz, rgb = model.points_xyz[keep_pt], model.points_rgb[keep_pt]
     removed = int(len(obs) - sum(len(t) for t in tracks))
     out = ModelResult(
-        image_ids=model.image_ids, cam_from_world=model.cam_from_world, points_xyz=np.array(xyz).reshape(-1, 3),
-        points_rgb=np.array(rgb, dtype=np.uint8).reshape(-1, 3), points_error=np.array(errs), tracks=tracks,
+        image_ids=model.image_ids, cam_from_world=model.cam_from_world, points_xyz=xyz.reshape(-1, 3),
+        points_rgb=rgb.astype(np.uint8).reshape(-1, 3), points_error=np.array(errs), tracks=tracks,
         edges=model.edges, stats=dict(model.stats),
     )
     return out, removed

@@ -135,7 +135,7 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
         if cameras_file is not None and not cameras_file.exists():
             raise InputError("cameras file not found", path=cameras_file)
         if plot is not None:
-            _require_plotting()
+            _require_plotting(plot)
         cfg = RunConfig(seed=seed, num_threads=threads).replace(
             boxes={"clip": clip_boxes},
             cameras={"camera_model": camera_model, "camera_params": params, "cameras_file": cameras_file},
@@ -154,16 +154,19 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
         click.echo(json.dumps(summary, indent=1, default=str))
 
 
-def _require_plotting() -> None:
+def _require_plotting(png: Path) -> None:
     """Fail before any work when --plot cannot be served; the message names ``pip install prago[plot]``."""
     from rich.markup import escape
 
+    from prago_cli.errors import InputError
     from prago_cli.plots import PlotUnavailable, require_matplotlib
 
     try:
         require_matplotlib()
     except PlotUnavailable as err:  # _fail prints with rich markup, which would swallow "[plot]"
         raise PlotUnavailable(escape(err.message)) from None
+    if not Path(png).absolute().parent.is_dir():
+        raise InputError("the folder of the plot does not exist", path=Path(png).absolute().parent)
 
 
 def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot=None) -> dict:
@@ -244,7 +247,7 @@ def eval_cmd(pred: tuple[Path, ...], gt: Path, image_list, summary: bool, fold_t
         if len(pred) > 1 and not summary:
             raise click.UsageError("several PRED folders need --summary")
         if plot is not None:
-            _require_plotting()
+            _require_plotting(plot)
         names_override = _read_image_list(image_list) if image_list else None
         results = []
         for p in pred:

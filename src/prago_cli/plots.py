@@ -183,7 +183,8 @@ def _draw_graph(ax, scene: _Scene, xy: np.ndarray, fig) -> None:
         fig.colorbar(lc, ax=ax, label=scene.support_label, shrink=0.85)
     ax.scatter(xy[:, 0], xy[:, 1], s=60, color="tab:red", edgecolor="black", zorder=2)
     for (x, y), name in zip(xy, scene.names):
-        ax.annotate(_short(name), (x, y), textcoords="offset points", xytext=(5, 5), fontsize=7, zorder=3)
+        ax.annotate(_short(name), (x, y), textcoords="offset points", xytext=(5, 5), fontsize=7, zorder=3,
+                    bbox={"boxstyle": "round,pad=0.15", "facecolor": "white", "alpha": 0.75, "edgecolor": "none"})
     ax.autoscale_view()
 
 

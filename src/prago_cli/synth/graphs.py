@@ -79,6 +79,7 @@ class SynthConfig:
     pool_frames: int = 18  # frames rendered per attempt to choose the cameras from
     max_attempts: int = 20  # scenes laid out before a graph gives up (then it raises)
     min_keypoints: int = 5  # fewer correspondences: the 5-point estimate is recorded as missing
+    strength_bonus: float = 0.6  # camera choice: preference for frames sharing many detections with the others
 
     def __post_init__(self) -> None:
         if self.regime not in REGIMES:
@@ -98,7 +99,8 @@ class KeypointParams:
 
     repeatability: float = 0.75  # chance that a visible texture point is detected and matched in a view
     noise_px: float = 1.2  # keypoint localisation noise, pixels (per axis)
-    outlier_rate: float = 0.4  # share of in-box correspondences re-assigned inside the partner box
+    outlier_rate: float = 0.4  # share of in-box correspondences re-assigned inside the partner box (mean)
+    outlier_spread: float = 0.15  # per box pair, the share is drawn around outlier_rate with this deviation
     structured_share: float = 0.7  # of those, re-assigned to another seen point (rest: anywhere in the box)
     twin_rate: float = 0.7  # chance that a look-alike point of a wrongly matched cluster member is matched
 
@@ -110,7 +112,7 @@ class SolverParams:
     method: str = "ransac"  # "ransac": OpenCV USAC as plain RANSAC | "magsac": prago's two_view.solve_essential
     threshold_px: float = 1.0  # inlier threshold (Sampson), pixels
     confidence: float = 0.999
-    max_iters: int = 1000
+    max_iters: tuple[int, int] = (1000, 1000)  # RANSAC iteration budget, drawn per edge in this range
 
 
 @dataclass(frozen=True)
@@ -163,22 +165,22 @@ def sample_params(rng: np.random.Generator, cfg: SynthConfig, family: str | None
                        spurious_rate=_u(rng, 0.0, 0.02))
     if regime == "paper":
         scene = SceneParams(
-            object_scale=_u(rng, 0.8, 1.2), cluster_scale=_u(rng, 0.6, 1.4), texture_median=float(np.exp(rng.uniform(np.log(25.0), np.log(150.0)))),
+            object_scale=_u(rng, 0.8, 1.2), cluster_scale=_u(rng, 0.6, 1.4), texture_median=float(np.exp(rng.uniform(np.log(40.0), np.log(100.0)))),
             texture_sigma=_u(rng, 0.7, 1.1), texture_max=80, structure_density=_u(rng, 2.0, 10.0),
             region_density=_u(rng, 10.0, 50.0), num_trajectories=int(rng.integers(2, 4)), pause_prob=_u(rng, 0.1, 0.5),
         )
-        kp = KeypointParams(repeatability=_u(rng, 0.55, 0.9), noise_px=_u(rng, 1.0, 1.5), outlier_rate=_u(rng, 0.15, 0.55),
+        kp = KeypointParams(repeatability=_u(rng, 0.6, 0.85), noise_px=_u(rng, 1.0, 1.5), outlier_rate=_u(rng, 0.25, 0.45), outlier_spread=0.15,
                             structured_share=_u(rng, 0.5, 0.9), twin_rate=_u(rng, 0.4, 0.9))
-        solver = SolverParams("ransac", threshold_px=_u(rng, 1.0, 2.0), confidence=0.999, max_iters=int(rng.integers(150, 401)))
+        solver = SolverParams("ransac", threshold_px=_u(rng, 1.0, 2.0), confidence=0.999, max_iters=(150, 400))
     else:
         scene = SceneParams(
             object_scale=_u(rng, 0.8, 1.2), cluster_scale=_u(rng, 0.6, 1.4), texture_median=float(np.exp(rng.uniform(np.log(30.0), np.log(150.0)))),
             texture_sigma=_u(rng, 0.6, 1.0), texture_max=300, structure_density=_u(rng, 4.0, 20.0),
             region_density=_u(rng, 40.0, 150.0), num_trajectories=int(rng.integers(2, 4)),
         )
-        kp = KeypointParams(repeatability=_u(rng, 0.35, 0.8), noise_px=_u(rng, 0.4, 0.9), outlier_rate=_u(rng, 0.05, 0.35),
+        kp = KeypointParams(repeatability=_u(rng, 0.35, 0.8), noise_px=_u(rng, 0.4, 0.9), outlier_rate=_u(rng, 0.05, 0.3), outlier_spread=0.1,
                             structured_share=_u(rng, 0.2, 0.6), twin_rate=_u(rng, 0.4, 0.9))
-        solver = SolverParams("magsac", threshold_px=1.0, confidence=0.9999, max_iters=10000)
+        solver = SolverParams("magsac", threshold_px=1.0, confidence=0.9999, max_iters=(10000, 10000))
     n_pairs = cfg.num_cameras * (cfg.num_cameras - 1) // 2
     target = int(np.clip(round(rng.normal(cfg.mean_edges * n_pairs / 28.0, cfg.edges_sd)), cfg.num_cameras - 1, n_pairs))
     return GraphParams(regime, family, focal, principal, scene, boxes, match, kp, solver, _u(rng, 1.0, 3.0), target)
@@ -224,10 +226,17 @@ def _pool(scene: Scene, cfg: SynthConfig, p: GraphParams, K: np.ndarray, rng: np
     return frames
 
 
-def _select(adj: np.ndarray, n: int, target: int, rng: np.random.Generator, restarts: int = 24) -> list[int] | None:
-    """``n`` pool frames, connected in ``adj``, whose edge count is closest to ``target`` (randomised greedy)."""
+def _select(adj: np.ndarray, n: int, target: int, rng: np.random.Generator, restarts: int = 24,
+            strength: np.ndarray | None = None, bonus: float = 0.0) -> list[int] | None:
+    """``n`` pool frames, connected in ``adj``, whose edge count is closest to ``target`` (randomised greedy).
+
+    With ``strength`` (matched detections per pair), a candidate's distance to the wanted number of new
+    edges is lowered by ``bonus`` per log-count of its strongest link into the selection: among frames
+    that keep the edge count on course, those that share more with the selection are preferred.
+    """
     F = len(adj)
     A = adj.astype(np.int64)
+    S = np.log1p(np.where(adj, strength, 0)) if strength is not None else np.zeros((F, F))
     deg = A.sum(1)
     starts = np.flatnonzero(deg > 0)
     if len(starts) == 0:
@@ -245,7 +254,7 @@ def _select(adj: np.ndarray, n: int, target: int, rng: np.random.Generator, rest
             if len(cand) == 0:
                 break
             want = target * (k + 1) * k / 2.0 / total_pairs - edges  # edges this step should add to stay on course
-            gap = np.abs(links[cand] - want) + rng.uniform(0, 0.9, len(cand))
+            gap = np.abs(links[cand] - want) + rng.uniform(0, 0.9, len(cand)) - bonus * S[np.ix_(cand, np.flatnonzero(in_sel))].max(1)
             c = int(cand[int(np.argmin(gap))])
             edges += int(links[c])
             sel.append(c)
@@ -335,7 +344,8 @@ def _correspondences(scene: Scene, fa: _Frame, fb: _Frame, oa, ob, pairs: np.nda
     owner_box = np.concatenate(owner_box)
     M = len(xa)
     if M:
-        out = np.flatnonzero(rng.random(M) < kp.outlier_rate)
+        rate = np.clip(kp.outlier_rate + rng.normal(0.0, kp.outlier_spread, len(pairs)), 0.02, 0.85)  # per box pair
+        out = np.flatnonzero(rng.random(M) < rate[owner_box])
         if len(out):
             seen_idx = np.flatnonzero(seen_b)
             in_b = _inside(uv_b[seen_idx], bb) if len(seen_idx) else np.zeros((0, len(pairs)), bool)
@@ -351,14 +361,14 @@ def _correspondences(scene: Scene, fa: _Frame, fb: _Frame, oa, ob, pairs: np.nda
     return xa, xb, counts
 
 
-def _ransac_params(sp: SolverParams, seed: int, n: int) -> "cv2.UsacParams":
+def _ransac_params(sp: SolverParams, seed: int, n: int, budget: int) -> "cv2.UsacParams":
     p = cv2.UsacParams()
     p.sampler = cv2.SAMPLING_UNIFORM
     p.score = cv2.SCORE_METHOD_RANSAC
     p.loMethod = cv2.LOCAL_OPTIM_NULL
     p.final_polisher = cv2.NONE_POLISHER
     # with few points the distinct 5-point samples are few: drawing 1.5 times their number covers most
-    p.maxIterations = int(min(sp.max_iters, max(10, 1.5 * math.comb(n, 5))))
+    p.maxIterations = int(min(budget, max(10, 1.5 * math.comb(n, 5))))
     p.confidence = float(sp.confidence)
     p.threshold = float(sp.threshold_px)
     p.randomGeneratorState = int(seed) & 0x7FFFFFFF
@@ -366,14 +376,19 @@ def _ransac_params(sp: SolverParams, seed: int, n: int) -> "cv2.UsacParams":
     return p
 
 
-def five_point(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, sp: SolverParams, seed: int) -> tuple[Rigid3 | None, int, str]:
-    """5-point + RANSAC + cheirality on pixel correspondences: (cam2_from_cam1 or None, inliers, status)."""
+def five_point(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, sp: SolverParams, seed: int,
+               max_iters: int | None = None) -> tuple[Rigid3 | None, int, str]:
+    """5-point + RANSAC + cheirality on pixel correspondences: (cam2_from_cam1 or None, inliers, status).
+
+    ``max_iters`` overrides the upper end of ``sp.max_iters``.
+    """
+    budget = int(max_iters if max_iters is not None else sp.max_iters[1])
     if len(xa) < 5:
         return None, 0, "too_few_points"
     f = 0.5 * (K[0, 0] + K[1, 1])
     c = K[:2, 2]
     if sp.method == "magsac":
-        cfg = TwoViewConfig(method="magsac", threshold_px=sp.threshold_px, confidence=sp.confidence, max_iters=sp.max_iters)
+        cfg = TwoViewConfig(method="magsac", threshold_px=sp.threshold_px, confidence=sp.confidence, max_iters=budget)
         sol = solve_essential((xa - c) / f, (xb - c) / f, f, cfg, seed)
         if sol is None:
             return None, 0, "ransac_failed"
@@ -383,7 +398,7 @@ def five_point(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, sp: SolverParams, 
     p2 = np.ascontiguousarray(xb, dtype=np.float64)
     Kf = np.array([[f, 0.0, c[0]], [0.0, f, c[1]], [0.0, 0.0, 1.0]])
     try:
-        E, mask = cv2.findEssentialMat(p1, p2, Kf, Kf, None, None, _ransac_params(sp, seed, len(p1)))
+        E, mask = cv2.findEssentialMat(p1, p2, Kf, Kf, None, None, _ransac_params(sp, seed, len(p1), budget))
     except cv2.error:
         return None, 0, "ransac_failed"
     if E is None or mask is None or E.shape[0] < 3:
@@ -417,7 +432,7 @@ def generate_graph(index: int, seed: int = 0, split: str = "train", cfg: SynthCo
         frames = _pool(scene, cfg, p, K, rng)
         pool = match_pool([f.det for f in frames], p.match, rng)
         adj = pool.counts >= cfg.min_box_matches
-        sel = _select(adj, n, p.target_edges, rng)
+        sel = _select(adj, n, p.target_edges, rng, strength=pool.counts, bonus=cfg.strength_bonus)
         if sel is None:
             continue
         sub = adj[np.ix_(sel, sel)]
@@ -471,10 +486,12 @@ def _edge(scene, fa, fb, oa, ob, i, j, pairs, wrong, K, p: GraphParams, cfg: Syn
     gt = relative_from_c2w(fa.world_from_cam, fb.world_from_cam)
     xa, xb, counts = _correspondences(scene, fa, fb, oa, ob, pairs, p.keypoints, rng)
     seed_f, seed_b = int(rng.integers(1 << 31)), int(rng.integers(1 << 31))
+    lo, hi = p.solver.max_iters
+    budget = int(rng.integers(lo, hi + 1))
     est, status = {}, {}
     support: dict = {"num_matched_boxes": int(len(pairs)), "num_keypoints": int(len(xa))}
     if len(xa) >= cfg.min_keypoints:
-        pose, n_inl, st = five_point(xa, xb, K, p.solver, seed_f)
+        pose, n_inl, st = five_point(xa, xb, K, p.solver, seed_f, budget)
     else:
         pose, n_inl, st = None, 0, "too_few_points"
     status["feature_5pt"] = st
@@ -488,7 +505,7 @@ def _edge(scene, fa, fb, oa, ob, i, j, pairs, wrong, K, p: GraphParams, cfg: Syn
         support["median_tri_angle_deg"] = float(np.median(ang)) if len(ang) else 0.0
     ca = 0.5 * (fa.det.xyxy[pairs[:, 0], :2] + fa.det.xyxy[pairs[:, 0], 2:])
     cb = 0.5 * (fb.det.xyxy[pairs[:, 1], :2] + fb.det.xyxy[pairs[:, 1], 2:])
-    bpose, b_inl, bst = five_point(ca, cb, K, p.solver, seed_b)
+    bpose, b_inl, bst = five_point(ca, cb, K, p.solver, seed_b, budget)
     status["bb_centre_5pt"] = bst
     support["bb_num_inliers"] = b_inl
     if bpose is not None:
