@@ -84,8 +84,6 @@ def test_eval_summary_over_runs(example_run):
 def test_pycolmap_bundle_adjustment_converges(example_run, tmp_path):
     out, _ = example_run
     rec = pycolmap.Reconstruction(str(out / "0"))
-    for pid in rec.point3D_ids():
-        pass
     cfg = pycolmap.BundleAdjustmentConfig()
     for image_id in rec.reg_image_ids():
         cfg.add_image(image_id)
@@ -95,7 +93,7 @@ def test_pycolmap_bundle_adjustment_converges(example_run, tmp_path):
     opts.refine_extra_params = False
     summary = pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
     assert summary.is_solution_usable()
-    assert summary.termination_type == pycolmap.BundleAdjustmentTerminationType.CONVERGENCE if hasattr(pycolmap, "BundleAdjustmentTerminationType") else True
+    assert summary.termination_type == pycolmap.BundleAdjustmentTerminationType.CONVERGENCE
 
 
 @pytest.mark.skipif(shutil.which("colmap") is None, reason="colmap binary not installed")
@@ -220,3 +218,40 @@ def test_images_missing_from_boxes_are_left_out_with_a_warning(example_copy, tmp
 def test_usage_error_exits_2(tmp_path):
     res = CliRunner().invoke(main, ["run", str(EXAMPLE / "images")])
     assert res.exit_code == 2
+
+
+def test_disconnected_view_graph_gives_one_model_per_component(tmp_path):
+    names = sorted(json.loads((EXAMPLE / "boxes.json").read_text())["images"])
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in (0, 1, 6, 7):  # two pairs of frames with no view in common
+        shutil.copy(EXAMPLE / "images" / names[k], images / names[k])
+    out = tmp_path / "sparse"
+    res = invoke(["run", images, EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--attach-min-inliers", "0", "--json", "-q"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["num_models"] == 2
+    assert sorted(p.name for p in out.iterdir()) == ["0", "1", "prago_run.json"]
+    for k, expected in enumerate(([names[0], names[1]], [names[6], names[7]])):
+        rec = pycolmap.Reconstruction(str(out / str(k)))
+        assert sorted(img.name for img in rec.images.values()) == expected
+        assert rec.num_points3D() > 0
+
+
+def test_database_and_bundle_adjust(tmp_path):
+    out, db = tmp_path / "sparse", tmp_path / "database.db"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--database", db, "--bundle-adjust", "--json", "-q"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    stats = summary["models"][0]["stats"]
+    assert stats["ba_mean_reprojection_error_after_px"] < stats["ba_mean_reprojection_error_before_px"]
+    assert stats["ba_refined_intrinsics"] is False  # the intrinsics were given
+    database = pycolmap.Database.open(str(db))
+    assert database.num_images() == 8 and database.num_keypoints() > 1000
+    rec = pycolmap.Reconstruction(str(out / "0"))
+    names = {img.name for img in rec.images.values()}
+    assert {database.read_image(i).name for i in rec.reg_image_ids()} == names  # same ids and names
+    ev = json.loads(invoke(["eval", "--gt", EXAMPLE / "gt", out, "--json"]).stdout)
+    assert ev["rot_mean_deg"] < 1.0 and ev["n_registered"] == 8
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", tmp_path / "other", *INTRINSICS, "--database", db])
+    assert res.exit_code == EXIT_OUTPUT_EXISTS  # an existing database is kept too

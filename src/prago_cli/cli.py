@@ -104,6 +104,7 @@ def main() -> None:
 @click.option("--cameras-file", type=click.Path(path_type=Path), default=None, help='Per-image intrinsics: JSON {"<image>": {"model": ..., "params": [...]}, "*": {...}} or a COLMAP model folder.')
 @click.option("--clip-boxes", is_flag=True, help="Clip boxes that stick out of their image instead of failing.")
 @click.option("--min-box-matches", type=click.IntRange(1), default=3, show_default=True, help="Matched boxes for a pair to be a view-graph edge.")
+@click.option("--attach-min-inliers", type=click.IntRange(0), default=6, show_default=True, help="Cameras that no verified pair reaches are attached through pairs with this many 5-point inliers (rough poses, listed in prago_run.json); 0: leave them out.")
 @click.option("--keypoints", type=click.Choice(["in_boxes", "all"]), default="in_boxes", show_default=True, help="Matches given to the 5-point solver: inside matched boxes (the paper's input) or all.")
 @click.option("--rotation-averaging", type=click.Choice(["irls", "glomap"]), default="irls", show_default=True, help="Rotation averaging: robust L1+IRLS (Geman-McClure) or GLOMAP's averager.")
 @click.option("--max-features", type=click.IntRange(100), default=8000, show_default=True, help="SIFT keypoints per image.")
@@ -118,7 +119,7 @@ def main() -> None:
 @click.option("-v", "--verbose", count=True, help="More detail on stderr (-vv: also COLMAP's own logs).")
 @click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr.")
 def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params, cameras_file, clip_boxes, min_box_matches,
-            keypoints, rotation_averaging, max_features, bundle_adjust, database, output_format, seed, threads, overwrite,
+            attach_min_inliers, keypoints, rotation_averaging, max_features, bundle_adjust, database, output_format, seed, threads, overwrite,
             as_json, plot, verbose, quiet) -> None:
     """Reconstruct IMAGES (a folder) with the objectness boxes in BOXES (prago-boxes/1 or COCO JSON)."""
     try:
@@ -142,6 +143,7 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
             features={"max_num_features": max_features, "num_threads": threads},
             matching={"num_threads": threads},
             box_association={"min_box_matches": min_box_matches},
+            view_graph={"attach_min_inliers": attach_min_inliers},
             two_view={"keypoints": keypoints},
             rotation={"method": rotation_averaging},
             bundle_adjust={"enabled": bundle_adjust},

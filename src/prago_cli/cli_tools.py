@@ -38,7 +38,7 @@ def _cli():
 @click.option("--min-area", type=click.FloatRange(0.0, 1.0), default=0.02, show_default=True, help="Smallest box, fraction of the image area.")
 @click.option("--max-area", type=click.FloatRange(0.0, 1.0), default=0.60, show_default=True, help="Largest box, fraction of the image area.")
 @click.option("--max-aspect", type=click.FloatRange(1.0), default=4.0, show_default=True, help="Largest aspect ratio max(w/h, h/w).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seeds selective search's ranking: the same images and seed give the same boxes.")
+@click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Seeds selective search's ranking: the same images and seed give the same boxes.")
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Images processed in parallel (processes); the boxes do not depend on it.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing boxes file.")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")

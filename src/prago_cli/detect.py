@@ -55,8 +55,8 @@ class DetectConfig:
             raise ValueError(f"unknown selective-search method {self.method!r} ({' | '.join(METHODS)})")
         if not 0.0 <= self.min_area_frac < self.max_area_frac <= 1.0:
             raise ValueError("need 0 <= min_area_frac < max_area_frac <= 1")
-        if self.max_aspect < 1.0 or self.top_n < 1 or self.max_side_px < 16 or self.workers < 1:
-            raise ValueError("need max_aspect >= 1, top_n >= 1, max_side_px >= 16, workers >= 1")
+        if self.max_aspect < 1.0 or self.top_n < 1 or self.max_side_px < 16 or self.workers < 1 or self.seed < 0:
+            raise ValueError("need max_aspect >= 1, top_n >= 1, max_side_px >= 16, workers >= 1, seed >= 0")
         if not 0.0 < self.nms_iou <= 1.0:
             raise ValueError("need 0 < nms_iou <= 1")
 
@@ -180,7 +180,8 @@ def _seed_c_rand(seed: int) -> bool:
             _LIBC = None
     if _LIBC is None:
         return False
-    # glibc treats srand(0) as srand(1): shift so that every seed >= 0 gives its own sequence.
+    # glibc treats srand(0) as srand(1): shift so that every seed >= 0 gives its own sequence (seed 0 is
+    # srand(1), the state of a fresh process, which is how the shipped boxes were made).
     _LIBC.srand(ctypes.c_uint((int(seed) + 1) & 0xFFFFFFFF))
     return True
 

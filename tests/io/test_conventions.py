@@ -146,3 +146,79 @@ def test_rigid_pycolmap_round_trip(rng):
         comp = rigid_from_pycolmap(rigid_to_pycolmap(pose) * rigid_to_pycolmap(other))
         np.testing.assert_allclose(comp.matrix(), (pose * other).matrix(), atol=1e-12)
         np.testing.assert_allclose(rigid_from_pycolmap(pc.inverse()).matrix(), pose.inverse().matrix(), atol=1e-12)
+
+
+# ----------------------------------------------------------------------------------- boxes and exports (issue #5)
+
+from prago_cli.io.conventions import (  # noqa: E402
+    COLMAP_TO_NERFSTUDIO_PIXEL_SHIFT,
+    cam_from_world_to_opengl_c2w,
+    cam_from_world_to_tum,
+    opencv_rects_to_xyxy,
+    opengl_c2w_to_cam_from_world,
+    tum_to_cam_from_world,
+    xyxy_to_opencv_rects,
+)
+
+
+def test_opencv_rects_round_trip_and_cell_coverage(rng):
+    rects = np.c_[rng.integers(0, 300, (20, 2)), rng.integers(1, 100, (20, 2))]
+    scale = (640 / 320, 512 / 213)
+    xyxy = opencv_rects_to_xyxy(rects, scale)
+    np.testing.assert_allclose(xyxy_to_opencv_rects(xyxy, scale), rects, atol=1e-9)
+    np.testing.assert_allclose(opencv_rects_to_xyxy(xyxy_to_opencv_rects(xyxy, scale), scale), xyxy, atol=1e-9)
+    # a 1-pixel rect at cell (0, 0) covers the corner-origin square [0, 1] x [0, 1]: no half-pixel shift
+    np.testing.assert_allclose(opencv_rects_to_xyxy(np.array([[0, 0, 1, 1]])), [[0, 0, 1, 1]])
+    # the whole copy maps onto the whole full-size image
+    np.testing.assert_allclose(opencv_rects_to_xyxy(np.array([[0, 0, 320, 213]]), scale), [[0, 0, 640, 512]])
+
+
+def test_rect_of_a_mask_is_its_cell_range():
+    """cv2.boundingRect of a filled block of pixel cells gives the block's corner-origin extent."""
+    mask = np.zeros((40, 50), np.uint8)
+    mask[5:17, 9:30] = 1  # rows 5..16, columns 9..29
+    x, y, w, h = cv2.boundingRect(mask)
+    np.testing.assert_allclose(opencv_rects_to_xyxy(np.array([[x, y, w, h]])), [[9, 5, 30, 17]])
+
+
+def test_opengl_c2w_round_trip_and_known_camera(rng):
+    for _ in range(5):
+        pose = _random_pose(rng)
+        back = opengl_c2w_to_cam_from_world(cam_from_world_to_opengl_c2w(pose))
+        np.testing.assert_allclose(back.matrix(), pose.matrix(), atol=1e-12)
+    centre, target = np.array([1.0, 2.0, 0.5]), np.array([0.0, 0.0, 0.0])
+    c2w = cam_from_world_to_opengl_c2w(look_at(centre, target))
+    np.testing.assert_allclose(c2w[:3, 3], centre, atol=1e-12)
+    forward = (target - centre) / np.linalg.norm(target - centre)
+    np.testing.assert_allclose(c2w[:3, 2], -forward, atol=1e-12)  # looks down -z
+    assert c2w[2, 1] > 0  # camera y is up (world z up)
+    # against pycolmap: the OpenGL c2w is pycolmap's cam_from_world inverted, y and z columns negated
+    pc = rigid_to_pycolmap(look_at(centre, target))
+    M = np.eye(4)
+    M[:3] = np.asarray(pc.inverse().matrix())
+    M[:3, 1:3] *= -1
+    np.testing.assert_allclose(c2w, M, atol=1e-12)
+
+
+def test_tum_pose_round_trip_and_against_pycolmap(rng):
+    for _ in range(5):
+        pose = _random_pose(rng)
+        row = cam_from_world_to_tum(pose)
+        assert row.shape == (7,) and row[6] >= 0
+        np.testing.assert_allclose(tum_to_cam_from_world(row).matrix(), pose.matrix(), atol=1e-12)
+        # tx ty tz is the camera centre; qx qy qz qw is pycolmap's (xyzw) world_from_cam rotation
+        np.testing.assert_allclose(row[:3], pose.centre(), atol=1e-12)
+        q = np.asarray(rigid_to_pycolmap(pose).inverse().rotation.quat)
+        q = q if q[3] >= 0 else -q
+        np.testing.assert_allclose(row[3:], q, atol=1e-12)
+        np.testing.assert_allclose(SciRot.from_quat(row[3:]).as_matrix(), pose.R.T, atol=1e-12)
+
+
+def test_nerfstudio_principal_point_is_colmaps():
+    """A ray through pixel (u + 0.5, v + 0.5) with COLMAP's cx, cy hits what pycolmap projects there."""
+    assert COLMAP_TO_NERFSTUDIO_PIXEL_SHIFT == 0.0
+    cam = pinhole_camera().to_pycolmap()
+    fx, fy, cx, cy = cam.params
+    u, v = 100, 37  # pixel indices; nerfstudio's ray goes through the cell centre
+    ray = np.array([(u + 0.5 - (cx + COLMAP_TO_NERFSTUDIO_PIXEL_SHIFT)) / fx, (v + 0.5 - cy) / fy, 1.0])
+    np.testing.assert_allclose(cam.img_from_cam(ray[None])[0], [u + 0.5, v + 0.5], atol=1e-9)

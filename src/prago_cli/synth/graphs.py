@@ -80,6 +80,7 @@ class SynthConfig:
     max_attempts: int = 20  # scenes laid out before a graph gives up (then it raises)
     min_keypoints: int = 5  # fewer correspondences: the 5-point estimate is recorded as missing
     strength_bonus: float = 0.6  # camera choice: preference for frames sharing many detections with the others
+    min_strong_link: int = 5  # camera choice: each camera shares this many matched detections with another (0: off)
 
     def __post_init__(self) -> None:
         if self.regime not in REGIMES:
@@ -227,16 +228,18 @@ def _pool(scene: Scene, cfg: SynthConfig, p: GraphParams, K: np.ndarray, rng: np
 
 
 def _select(adj: np.ndarray, n: int, target: int, rng: np.random.Generator, restarts: int = 24,
-            strength: np.ndarray | None = None, bonus: float = 0.0) -> list[int] | None:
+            strength: np.ndarray | None = None, bonus: float = 0.0, min_strong: int = 0) -> list[int] | None:
     """``n`` pool frames, connected in ``adj``, whose edge count is closest to ``target`` (randomised greedy).
 
     With ``strength`` (matched detections per pair), a candidate's distance to the wanted number of new
     edges is lowered by ``bonus`` per log-count of its strongest link into the selection: among frames
-    that keep the edge count on course, those that share more with the selection are preferred.
+    that keep the edge count on course, those that share more with the selection are preferred; with
+    ``min_strong``, a frame joins only through a link of at least that many matched detections.
     """
     F = len(adj)
     A = adj.astype(np.int64)
     S = np.log1p(np.where(adj, strength, 0)) if strength is not None else np.zeros((F, F))
+    strong = (strength >= min_strong) if (strength is not None and min_strong > 0) else None
     deg = A.sum(1)
     starts = np.flatnonzero(deg > 0)
     if len(starts) == 0:
@@ -250,7 +253,7 @@ def _select(adj: np.ndarray, n: int, target: int, rng: np.random.Generator, rest
         edges = 0
         for k in range(1, n):
             links = A[:, in_sel].sum(1)
-            cand = np.flatnonzero(~in_sel & (links > 0))
+            cand = np.flatnonzero(~in_sel & (links > 0) & (strong[:, in_sel].any(1) if strong is not None else True))
             if len(cand) == 0:
                 break
             want = target * (k + 1) * k / 2.0 / total_pairs - edges  # edges this step should add to stay on course
@@ -432,7 +435,7 @@ def generate_graph(index: int, seed: int = 0, split: str = "train", cfg: SynthCo
         frames = _pool(scene, cfg, p, K, rng)
         pool = match_pool([f.det for f in frames], p.match, rng)
         adj = pool.counts >= cfg.min_box_matches
-        sel = _select(adj, n, p.target_edges, rng, strength=pool.counts, bonus=cfg.strength_bonus)
+        sel = _select(adj, n, p.target_edges, rng, strength=pool.counts, bonus=cfg.strength_bonus, min_strong=cfg.min_strong_link)
         if sel is None:
             continue
         sub = adj[np.ix_(sel, sel)]

@@ -1,0 +1,129 @@
+"""``prago info``: versions, weights (with checksums and card), the colmap binary, threads."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import stat
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from prago_cli import __version__, info
+from prago_cli.cli import main
+
+
+@pytest.fixture()
+def no_weights(monkeypatch, tmp_path):
+    """Search only empty folders, whatever weights the repository holds."""
+    monkeypatch.setattr(info, "weights_search_path", lambda: [("test", tmp_path / "empty")])
+
+
+def test_collect_info_keys_and_versions(no_weights):
+    out = info.collect_info()
+    assert out["prago"] == __version__
+    for dist in ("numpy", "scipy", "opencv-contrib-python-headless", "pycolmap", "torch", "click", "rich", "matplotlib"):
+        assert dist in out["versions"]
+    assert out["versions"]["numpy"] != "not installed"
+    assert out["weights"]["status"] == "none found" and out["weights"]["entries"] == []
+    t = out["threads"]
+    assert t["cpu_count"] == os.cpu_count() and t["prago_default"] == 2 and t["opencv"] >= 1
+    json.dumps(out)  # JSON-ready
+
+
+def test_weights_search_order(monkeypatch, tmp_path):
+    monkeypatch.setenv(info.WEIGHTS_ENV, str(tmp_path))
+    origins = [origin for origin, _ in info.weights_search_path()]
+    assert origins[0] == f"${info.WEIGHTS_ENV}" and "repository" in origins[1] and "package" in origins[2]
+    assert info.weights_search_path()[1][1] == Path(info.__file__).resolve().parents[2] / "weights"
+
+
+def _weights_folder(tmp_path: Path, good: bytes = b"net-a", manifest=None) -> Path:
+    folder = tmp_path / "weights"
+    folder.mkdir()
+    (folder / "a.pt").write_bytes(good)
+    (folder / "b.pt").write_bytes(b"net-b")
+    sha = hashlib.sha256(good).hexdigest()
+    if manifest is None:
+        manifest = {"weights": [
+            {"name": "refine", "file": "a.pt", "sha256": sha, "format": "torchscript"},
+            {"name": "rotavg", "file": "b.pt", "sha256": "0" * 64},
+            {"name": "gone", "file": "c.pt", "sha256": sha},
+        ]}
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    (folder / "CARD.md").write_text("# Training card\ntrained on 7-Scenes small graphs\n")
+    return folder
+
+
+def test_weights_checksums_and_card(monkeypatch, tmp_path):
+    folder = _weights_folder(tmp_path)
+    monkeypatch.setattr(info, "weights_search_path", lambda: [("empty", tmp_path / "nothing"), ("test", folder)])
+    w = info.find_weights()
+    assert w["dir"] == str(folder) and w["status"] == "mismatch"
+    by_name = {e["name"]: e for e in w["entries"]}
+    assert by_name["refine"]["ok"] and by_name["refine"]["sha256"] == hashlib.sha256(b"net-a").hexdigest()
+    assert by_name["refine"]["format"] == "torchscript" and by_name["refine"]["size_bytes"] == 5
+    assert by_name["rotavg"]["problem"] == "checksum mismatch" and not by_name["rotavg"]["ok"]
+    assert by_name["gone"]["problem"] == "file missing"
+    assert "7-Scenes" in w["card"]["text"]
+
+
+def test_weights_ok_list_manifest_and_invalid(monkeypatch, tmp_path):
+    sha = hashlib.sha256(b"net-a").hexdigest()
+    folder = _weights_folder(tmp_path, manifest=[{"file": "a.pt", "sha256": sha.upper()}])
+    monkeypatch.setattr(info, "weights_search_path", lambda: [("test", folder)])
+    w = info.find_weights()
+    assert w["status"] == "ok" and w["entries"][0]["name"] == "a"
+    (folder / "manifest.json").write_text("{not json")
+    assert info.find_weights()["status"] == "invalid"
+    (folder / "manifest.json").write_text(json.dumps({"refine": {"file": "a.pt", "sha256": sha}}))
+    assert info.find_weights()["status"] == "ok"
+
+
+def _fake_colmap(folder: Path, script: str) -> None:
+    folder.mkdir(exist_ok=True)
+    exe = folder / "colmap"
+    exe.write_text("#!/bin/sh\n" + script + "\n")
+    exe.chmod(exe.stat().st_mode | stat.S_IEXEC)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="shell script as a fake binary")
+def test_colmap_binary(monkeypatch, tmp_path):
+    monkeypatch.setenv("PATH", str(tmp_path / "none"))
+    assert info.colmap_binary() == {"path": None, "version": None, "first_line": None}
+    _fake_colmap(tmp_path / "bin", 'echo "COLMAP 3.9.1 -- Structure-from-Motion and Multi-View Stereo"; echo "usage"')
+    monkeypatch.setenv("PATH", str(tmp_path / "bin"))
+    c = info.colmap_binary()
+    assert c["path"] == str(tmp_path / "bin" / "colmap") and c["version"] == "3.9.1"
+    _fake_colmap(tmp_path / "slow", "sleep 5")
+    monkeypatch.setenv("PATH", os.pathsep.join([str(tmp_path / "slow"), "/bin", "/usr/bin"]))
+    c = info.colmap_binary(timeout_s=0.3)
+    assert c["version"] is None and "failed" in c["error"]
+
+
+def test_parse_colmap_version():
+    assert info.parse_colmap_version("COLMAP 3.8 -- Structure-from-Motion and Multi-View Stereo") == "3.8"
+    assert info.parse_colmap_version("COLMAP 4.2.1 (Commit bd1fcf6)") == "4.2.1"
+    assert info.parse_colmap_version("COLMAP 3.12.0.dev0 -- x") == "3.12.0.dev0"
+    assert info.parse_colmap_version("something else") is None
+
+
+def test_cli_info(no_weights):
+    runner = CliRunner()
+    res = runner.invoke(main, ["info", "--json"])
+    assert res.exit_code == 0, res.stderr
+    assert json.loads(res.stdout)["weights"]["status"] == "none found"
+    res = runner.invoke(main, ["info"])
+    assert res.exit_code == 0
+    assert "weights: none found" in res.stdout and "threads:" in res.stdout and "pycolmap" in res.stdout
+
+
+def test_cli_info_with_weights_and_card(monkeypatch, tmp_path):
+    folder = _weights_folder(tmp_path)
+    monkeypatch.setattr(info, "weights_search_path", lambda: [("test", folder)])
+    res = CliRunner().invoke(main, ["info", "--card"])
+    assert res.exit_code == 0
+    assert "checksum mismatch" in res.stdout and "file missing" in res.stdout and "7-Scenes" in res.stdout
