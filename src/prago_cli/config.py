@@ -16,6 +16,7 @@ from prago_cli.bundle_adjustment import BundleAdjustConfig
 from prago_cli.features import FeaturesConfig, MatchingConfig
 from prago_cli.io.boxes import BoxesConfig
 from prago_cli.io.cameras import CamerasConfig
+from prago_cli.networks.apply import NetworksConfig
 from prago_cli.rotation_averaging import RotationAveragingConfig
 from prago_cli.translation_averaging import BataConfig, PointPositioningConfig
 from prago_cli.triangulation import TriangulationConfig
@@ -39,6 +40,7 @@ class RunConfig:
     positioning: PointPositioningConfig = field(default_factory=PointPositioningConfig)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     bundle_adjust: BundleAdjustConfig = field(default_factory=BundleAdjustConfig)
+    networks: NetworksConfig = field(default_factory=NetworksConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return _to_jsonable(self)

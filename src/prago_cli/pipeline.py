@@ -9,6 +9,7 @@ Progress is reported through ``progress(stage, done, total)``; nothing here prin
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Callable
@@ -143,6 +144,7 @@ def reconstruct_component(
     normalised: list[np.ndarray],
     cfg: RunConfig,
     timer: _Timer,
+    nets: dict | None = None,
 ) -> ModelResult:
     """Rotation averaging, BATA and triangulation of one connected component (global image indices)."""
     n = len(component)
@@ -156,7 +158,14 @@ def reconstruct_component(
     idx, R_rel, t_rel, w = edge_arrays(component, ra_edges, pairs)
     with timer.stage("rotation_averaging"):
         score = _matches_explained_score(component, matches, normalised, cameras, cfg)
-        R_abs = average_rotations(n, idx, R_rel, w, cfg.rotation, seed=cfg.seed, score=score)
+        classical = cfg.rotation if cfg.rotation.method != "prago" else dataclasses.replace(cfg.rotation, method="irls")
+        R_abs = average_rotations(n, idx, R_rel, w, classical, seed=cfg.seed, score=score)
+        if cfg.rotation.method == "prago" and nets is not None and "rago" in nets and len(idx):
+            from prago_cli.networks.apply import rago_rotations
+            from prago_cli.networks.inputs import pair_features
+
+            support = np.array([pair_features(pairs[e].num_inliers, pairs[e].num_used, len(pairs[e].box_matches), pairs[e].median_tri_angle_deg) for e in ra_edges])
+            R_abs = rago_rotations(nets["rago"], n, idx, R_rel, support, R_abs, cfg.networks.rago_iterations)
     attach = set(attach_edges)
     with timer.stage("translation_averaging"):
         # With the global rotations fixed, re-estimate every pair's translation direction (2-point
@@ -281,6 +290,17 @@ def run(
         for k, reason in graph.left_out.items():
             left_out[images[k].name] = reason
     counts = _counts(images, active, features, matches, pairs, graph)
+    nets, cfg, net_notes = _load_networks(cfg, len(active))
+    warnings += net_notes
+    counts["networks"] = {"refine": cfg.networks.refine == "on", "rotation_averaging": cfg.rotation.method}
+    if cfg.networks.refine == "on" and nets is not None:
+        from prago_cli.networks.apply import refine_pairs
+
+        with timer.stage("refinement"):
+            selected = [p for c in graph.components for p, g in pairs.items()
+                        if p[0] in c and p[1] in c and (g.status == "ok" or p in graph.edges)]
+            pairs, report = refine_pairs(nets["refine"], pairs, selected, cameras, boxes)
+        counts["refinement"] = report
     if not graph.components:
         raise NoReconstructionError(
             "the view graph has no edge: no image pair has "
@@ -292,12 +312,13 @@ def run(
     normalised = [normalise_keypoints(cameras[k], features[k].keypoints) if k in set(active) else np.zeros((0, 2)) for k in range(len(images))]
     models: list[ModelResult] = []
     for comp in graph.components:
-        models.append(reconstruct_component(comp, graph.edges, graph.attach_edges, pairs, matches, cameras, features, normalised, cfg, timer))
+        models.append(reconstruct_component(comp, graph.edges, graph.attach_edges, pairs, matches, cameras, features, normalised, cfg, timer, nets))
     if cfg.bundle_adjust.enabled:
         with timer.stage("bundle_adjustment"):
             models, cameras = _bundle_adjust(models, images, cameras, features, pairs, matches, normalised, cfg)
     models.sort(key=lambda m: (-len(m.image_ids), m.image_ids[0]))
     counts["num_models"] = len(models)
+    timer.timings.setdefault("refinement", 0.0)
     counts["num_registered_images"] = int(sum(len(m.image_ids) for m in models))
     timer.timings["total"] = time.perf_counter() - t_start
     return RunResult(
@@ -322,6 +343,42 @@ def _bundle_adjust(models, images, cameras, features, pairs, matches, normalised
             m = ModelResult(m.image_ids, m.cam_from_world, xyz, rgb, errors, kept, m.edges, dict(m.stats))
         out.append(m)
     return out, cameras
+
+
+def _load_networks(cfg: RunConfig, num_images: int) -> tuple[dict | None, RunConfig, list[str]]:
+    """Resolve ``auto`` settings: the networks are the default whenever their weights load.
+
+    An explicit request (``--refine``, ``--rotation-averaging prago``) with missing weights, or corrupt
+    weights in any case, raises :class:`~prago_cli.errors.WeightsError`; with ``auto`` and no weights
+    installed at all, the classical path runs and a warning says so.
+    """
+    from prago_cli.errors import WeightsError
+
+    want_refine = cfg.networks.refine in ("auto", "on")
+    want_rago = cfg.rotation.method in ("auto", "prago")
+    notes: list[str] = []
+    nets = None
+    if (want_refine or want_rago) and num_images > cfg.networks.max_cameras:
+        notes.append(f"{num_images} images is more than the networks take ({cfg.networks.max_cameras}): classical path")
+        want_refine = want_rago = False
+    if want_refine or want_rago:
+        from prago_cli.networks.weights import default_weights_dir, load_modules
+
+        folder = Path(cfg.networks.weights_dir) if cfg.networks.weights_dir else default_weights_dir()
+        explicit = cfg.networks.refine == "on" or cfg.rotation.method == "prago"
+        if folder is None and not explicit:
+            notes.append("no network weights installed: classical refinement-free path (prago info shows where weights are looked for)")
+            want_refine = want_rago = False
+        else:
+            try:
+                nets = load_modules(folder)
+            except WeightsError:
+                raise
+    cfg = cfg.replace(
+        networks={"refine": "on" if want_refine and nets is not None else "off"},
+        rotation={"method": "prago" if want_rago and nets is not None else ("irls" if cfg.rotation.method in ("auto", "prago") else cfg.rotation.method)},
+    )
+    return nets, cfg, notes
 
 
 def _counts(images: list[ImageInfo], active: list[int], features, matches, pairs, graph) -> dict:

@@ -29,7 +29,7 @@ from prago_cli.geometry.rotations import so3_exp, so3_log
 
 @dataclass(frozen=True)
 class RotationAveragingConfig:
-    method: str = "irls"  # irls | glomap  (prago: the learned averager, see networks)
+    method: str = "auto"  # auto: prago whenever the weights load, else irls | prago | irls | glomap
     l1_iters: int = 5  # outer L1 steps (each solved by reweighting)
     irls_iters: int = 100  # Geman-McClure IRLS steps
     sigma_deg: float = 5.0  # Geman-McClure scale
@@ -240,8 +240,8 @@ def average_rotations(
         if R is not None:
             return R
         # GLOMAP can refuse tiny graphs; the robust IRLS path always answers
-    elif cfg.method != "irls":
-        raise ValueError(f"unknown rotation averaging method {cfg.method!r} (irls | glomap)")
+    elif cfg.method not in ("irls", "auto", "prago"):
+        raise ValueError(f"unknown rotation averaging method {cfg.method!r} (irls | glomap; prago runs on top of irls)")
     trees = spanning_tree_hypotheses(n, edges, w, cfg.num_hypotheses, seed)
     w_norm = w / w.mean()
     degree = np.bincount(edges.ravel(), weights=np.r_[w_norm, w_norm], minlength=n)

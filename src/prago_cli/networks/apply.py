@@ -1,0 +1,94 @@
+"""The networks inside ``prago run``: refine the pairs of a view graph, average rotations with RAGO.
+
+Entry points :func:`refine_pairs` and :func:`rago_rotations`; both return data and leave the
+classical path to the caller when a graph is outside what the networks take.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from prago_cli.geometry.rigid import Rigid3
+from prago_cli.geometry.rotations import quat_to_matrix
+from prago_cli.networks.inputs import build_graph
+from prago_cli.types import CameraSpec, ImageBoxes, PairGeometry
+
+
+@dataclass(frozen=True)
+class NetworksConfig:
+    refine: str = "auto"  # auto: the refinement network whenever its weights load | on | off (--refine/--no-refine)
+    weights_dir: str | None = None  # default: $PRAGO_WEIGHTS_DIR, the packaged weights, the repository's weights/
+    rago_iterations: int = 8  # iterations of the averaging network (--rotation-averaging prago)
+    max_cameras: int = 500  # larger graphs take the classical path
+    min_box_matches: int = 1  # pairs need matched boxes to be refined
+
+
+def _normaliser(camera: CameraSpec):
+    from prago_cli.two_view import normalise_keypoints
+
+    return lambda xy: normalise_keypoints(camera, xy)
+
+
+def refine_pairs(
+    module,
+    pairs: dict[tuple[int, int], PairGeometry],
+    selected: list[tuple[int, int]],
+    cameras: list[CameraSpec],
+    boxes: list[ImageBoxes],
+) -> tuple[dict[tuple[int, int], PairGeometry], dict]:
+    """Refine the poses of ``selected`` pairs with the refinement network.
+
+    Returns (a copy of ``pairs`` with refined ``cam2_from_cam1`` for those pairs, a report with the
+    number of pairs refined, how many flips the network chose and the mean rotation change in degrees).
+    """
+    import torch
+
+    todo = [p for p in sorted(selected) if pairs[p].cam2_from_cam1 is not None and len(pairs[p].box_matches) > 0]
+    if not todo:
+        return pairs, {"refined_pairs": 0}
+    nodes = sorted({k for p in todo for k in p})
+    local = {g: k for k, g in enumerate(nodes)}
+    intr = [(cameras[g].mean_focal, cameras[g].width, cameras[g].height) for g in nodes]
+    graph = build_graph(
+        intr, [_normaliser(cameras[g]) for g in nodes], [boxes[g].xyxy for g in nodes],
+        [(local[i], local[j]) for i, j in todo], [pairs[p].cam2_from_cam1 for p in todo],
+        [pairs[p].box_matches.pairs for p in todo],
+        [(pairs[p].num_inliers, pairs[p].num_used, len(pairs[p].box_matches), pairs[p].median_tri_angle_deg) for p in todo],
+    )
+    with torch.no_grad():
+        pose, logits = module(*graph.refine_tensors())
+    pose = pose.numpy().astype(np.float64)
+    out = dict(pairs)
+    changes = []
+    for k, p in enumerate(todo):
+        R = quat_to_matrix(pose[k, :4])
+        t = pose[k, 4:7] / max(np.linalg.norm(pose[k, 4:7]), 1e-12)
+        old = pairs[p].cam2_from_cam1
+        changes.append(np.degrees(np.arccos(np.clip((np.trace(old.R.T @ R) - 1) / 2, -1, 1))))
+        out[p] = replace(pairs[p], cam2_from_cam1=Rigid3(R, t))
+    logits = logits.numpy()
+    return out, {
+        "refined_pairs": len(todo), "twist_flips": int((logits[:, 0] > 0).sum()), "t_sign_flips": int((logits[:, 1] > 0).sum()),
+        "mean_rotation_change_deg": float(np.mean(changes)), "max_rotation_change_deg": float(np.max(changes)),
+    }
+
+
+def rago_rotations(
+    module, n: int, edges: np.ndarray, rel: np.ndarray, support: np.ndarray, init: np.ndarray, iterations: int
+) -> np.ndarray:
+    """RAGO-style averaging from ``init`` (N, 3, 3) over edges (E, 2) with ``cam_j_from_cam_i`` rotations
+    (E, 3, 3) and (E, 5) support features; both directions are added here. Returns (N, 3, 3)."""
+    import torch
+
+    E = len(edges)
+    ei = torch.from_numpy(np.concatenate([edges, edges[:, ::-1]]).astype(np.int64))
+    R = torch.from_numpy(np.concatenate([rel, np.swapaxes(rel, 1, 2)]).astype(np.float32))
+    feat = torch.from_numpy(np.concatenate([support, support]).astype(np.float32))
+    assert ei.shape[0] == 2 * E
+    with torch.no_grad():
+        nodes, _ = module(ei, R, feat, torch.from_numpy(init.astype(np.float32)), int(iterations))
+    from prago_cli.geometry.rotations import project_to_so3
+
+    return project_to_so3(nodes[-1].numpy().astype(np.float64))

@@ -1,0 +1,163 @@
+"""``prago bench GRAPHS.json``: the paper's Tables 1 and 3 on PoserNet-format graphs.
+
+For every graph of the chosen split, the raw ``feature_5pt`` pairs and the pairs refined by the
+refinement network trained alone go through each rotation averager (EIG-SE3 on rotations, robust IRLS,
+GLOMAP's averager, the RAGO-style network trained alone), then BATA on the same pairs' translation
+directions with those rotations; ``prago`` is the jointly trained pair of networks. Errors per graph
+are ``prago eval``'s: rotation error after the robust global rotation alignment, camera-centre error
+after a positive-scale Sim(3) alignment in ground-truth metres, cameras outside the largest connected
+component count as unregistered (180 degrees, the ground-truth extent). The summary per pipeline has
+the keys of ``prago eval --summary``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from prago_cli.evaluation import evaluate, summarize
+from prago_cli.geometry.rigid import Rigid3
+from prago_cli.geometry.rotations import angle_between, quat_to_matrix
+from prago_cli.networks.data import irls_start
+from prago_cli.networks.inputs import graph_from_poser
+from prago_cli.view_graph import _components
+
+PIPELINES = ("raw+eig", "raw+irls", "raw+glomap", "raw+rago", "refined+eig", "refined+irls", "refined+glomap", "refined+rago", "prago")
+ERROR_BINS_DEG = np.arange(0.0, 181.0, 10.0)
+
+
+def _poses(pair_pose: np.ndarray) -> list[Rigid3]:
+    return [Rigid3(quat_to_matrix(p[:4].astype(np.float64)), p[4:7] / max(np.linalg.norm(p[4:7]), 1e-12)) for p in pair_pose]
+
+
+def _run_net(module, graph_inputs) -> np.ndarray:
+    import torch
+
+    with torch.no_grad():
+        pose, _ = module(*graph_inputs)
+    return pose.numpy().astype(np.float64)
+
+
+def _average(method: str, n: int, idx: np.ndarray, rel: np.ndarray, w: np.ndarray, feat: np.ndarray, rago=None, iterations: int = 8):
+    from prago_cli.eig_se3 import eig_rotations
+    from prago_cli.networks.apply import rago_rotations
+    from prago_cli.rotation_averaging import glomap_rotation_averaging
+
+    if method == "eig":
+        return eig_rotations(n, idx, rel, w)
+    init = _irls(n, idx, rel, w)
+    if method == "irls":
+        return init
+    if method == "glomap":
+        R = glomap_rotation_averaging(n, idx, rel, w)
+        return init if R is None else R
+    if method == "rago":
+        return rago_rotations(rago, n, idx, rel, feat, init, iterations)
+    raise ValueError(method)
+
+
+def _irls(n, idx, rel, w):
+    from prago_cli.geometry.rotations import canonical_quat, matrix_to_quat
+
+    pose = np.c_[canonical_quat(matrix_to_quat(rel)), np.zeros((len(rel), 3))]
+    return irls_start(n, idx, pose, w)
+
+
+def bench_graph(graph, nets: dict, iterations: int = 8) -> dict:
+    """Per-pipeline errors (``evaluate`` dicts) and per-edge rotation errors for one PoserGraph."""
+    from prago_cli.translation_averaging import average_translations, edge_directions
+
+    g, gt_pose, used = graph_from_poser(graph, "feature_5pt")
+    n = len(graph.cameras)
+    names = [str(k) for k in range(n)]
+    gt = {str(k): p for k, p in enumerate(graph.cam_from_world())}
+    out: dict = {"pipelines": {}, "edges": {}}
+    if len(g.pair_index) == 0:
+        for p in PIPELINES:
+            out["pipelines"][p] = evaluate(gt, {}, names)
+        return out
+    tensors = g.refine_tensors()
+    inputs = {"raw": g.pair_pose.astype(np.float64)}
+    if "refine_separate" in nets:
+        inputs["refined"] = _run_net(nets["refine_separate"], tensors)
+    joint = _run_net(nets["refine"], tensors) if "refine" in nets else None
+    R_gt = quat_to_matrix(gt_pose[:, :4].astype(np.float64))
+    for key, pose in list(inputs.items()) + ([("prago", joint)] if joint is not None else []):
+        out["edges"][key] = np.degrees(angle_between(quat_to_matrix(pose[:, :4]), R_gt)).tolist()
+    comps = _components(n, [tuple(map(int, p)) for p in g.pair_index])
+    comp = max(comps, key=len)
+    local = {c: k for k, c in enumerate(comp)}
+    sel = [k for k, (i, j) in enumerate(g.pair_index) if int(i) in local and int(j) in local]
+    idx = np.array([[local[int(g.pair_index[k, 0])], local[int(g.pair_index[k, 1])]] for k in sel]).reshape(-1, 2)
+    w = np.expm1(g.pair_feat[sel, 0].astype(np.float64) * 5.0) + 1.0
+    feat = g.pair_feat[sel]
+
+    def positions(R: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        v = edge_directions(R, idx, pose[sel, 4:7])
+        return average_translations(len(comp), idx, v, w)
+
+    runs: list[tuple[str, str, np.ndarray, object]] = []
+    for key in inputs:
+        for method in ("eig", "irls", "glomap", "rago"):
+            if method == "rago" and "rago_separate" not in nets:
+                continue
+            runs.append((f"{key}+{method}", method, inputs[key], nets.get("rago_separate")))
+    if joint is not None and "rago" in nets:
+        runs.append(("prago", "rago", joint, nets["rago"]))
+    for name, method, pose, rago in runs:
+        rel = quat_to_matrix(pose[sel, :4])
+        if len(comp) < 2:
+            out["pipelines"][name] = evaluate(gt, {}, names)
+            continue
+        R = _average(method, len(comp), idx, rel, w, feat, rago, iterations)
+        C = positions(R, pose)
+        pred = {str(c): Rigid3(R[k], -R[k] @ C[k]) for c, k in local.items()}
+        out["pipelines"][name] = evaluate(gt, pred, names)
+    return out
+
+
+def transfer_matrix(raw: list[float], refined: list[float]) -> dict:
+    """Counts of edges by (raw error bin, refined error bin), 10-degree bins (the paper's Fig. 3, right)."""
+    r = np.clip(np.digitize(raw, ERROR_BINS_DEG) - 1, 0, len(ERROR_BINS_DEG) - 2)
+    f = np.clip(np.digitize(refined, ERROR_BINS_DEG) - 1, 0, len(ERROR_BINS_DEG) - 2)
+    M = np.zeros((len(ERROR_BINS_DEG) - 1, len(ERROR_BINS_DEG) - 1), dtype=int)
+    np.add.at(M, (r, f), 1)
+    return {"bins_deg": ERROR_BINS_DEG.tolist(), "counts": M.tolist(), "rows": "raw error bin", "columns": "refined error bin"}
+
+
+def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
+    from prago_cli.io.posernet_json import iter_posernet_json
+
+    per_pipeline: dict[str, list[dict]] = {}
+    edges: dict[str, list[float]] = {}
+    count = 0
+    for _, _, graph in iter_posernet_json(Path(path), splits=[split]):
+        res = bench_graph(graph, nets)
+        for p, ev in res["pipelines"].items():
+            per_pipeline.setdefault(p, []).append(ev)
+        for k, e in res["edges"].items():
+            edges.setdefault(k, []).extend(e)
+        count += 1
+        if progress:
+            progress(count, limit or 0)
+        if limit is not None and count >= limit:
+            break
+    summary = {p: summarize(v) for p, v in per_pipeline.items()}
+    raw = np.array(edges.get("raw", []))
+    out: dict = {"n_graphs": count, "pipelines": {p: summary[p] for p in PIPELINES if p in summary}}
+    ref_key = "prago" if "prago" in edges else "refined"
+    if ref_key in edges and len(raw):
+        ref = np.array(edges[ref_key])
+        out["edges_over_150_deg_pct"] = {"raw": float(100 * np.mean(raw > 150)), "refined": float(100 * np.mean(ref > 150))}
+        good = raw < 1.0
+        out["accurate_edges_worsened_pct"] = {
+            "definition": "share of edges with raw error < 1 deg whose refined error is > 2 deg",
+            "value": float(100 * np.mean(ref[good] > 2.0)) if good.any() else None, "num_accurate_edges": int(good.sum()),
+        }
+        out["edge_error_median_deg"] = {"raw": float(np.median(raw)), "refined": float(np.median(ref))}
+        out["transfer_matrix"] = transfer_matrix(raw.tolist(), ref.tolist())
+        out["refined_edges_from"] = ref_key
+    out["edge_errors_deg"] = {k: v for k, v in edges.items()}
+    return out
