@@ -1,7 +1,7 @@
 """How ``prago run`` does with ``prago detect`` boxes against the boxes shipped in ../shared/data.
 
     python bench/bench_detect.py [--sets tum_fr3_office strecha_fountain] [--limit N]
-                                 [--variants shipped fast fast-seed1 single fast-top50]
+                                 [--variants shipped fast fast-seed1 single fast-top50 ...]
                                  [--workdir DIR] [--json FILE]
 
 For every data set, each detect variant is run once over all its images (in this process, one worker,
@@ -12,7 +12,9 @@ with ``prago eval``'s metrics. The table: median over subsets of the per-subset 
 % of subsets below 5 degrees, registration rate (subsets with all 8 images registered), median of the
 per-subset mean position error, detect time per image, mean ``prago run`` process wall time.
 
-Variants: ``shipped`` (the set's boxes.json), and ``prago detect`` configurations named in VARIANTS.
+Variants: ``shipped`` (the set's boxes.json), and ``prago detect`` configurations named in VARIANTS
+(``fast``: the shipped recipe, top 30; ``fast-top50``: ``prago detect``'s default; ``-seedK``: another
+seed of selective search's ranking, to see how much of a difference is chance).
 """
 
 from __future__ import annotations
@@ -32,15 +34,20 @@ from prago_cli.evaluation import evaluate, evaluate_model_dir, load_poses, summa
 from prago_cli.io.boxes import save_boxes  # noqa: E402
 from prago_cli.io.images import list_images  # noqa: E402
 
-# name -> DetectConfig (None: the shipped boxes.json). "fast" is `prago detect`'s default.
+# name -> DetectConfig (None: the shipped boxes.json). "fast" is the shipped boxes' recipe (top 30);
+# "fast-top50" is `prago detect`'s default.
 VARIANTS: dict[str, DetectConfig | None] = {
     "shipped": None,
-    "fast": DetectConfig(),
-    "fast-seed1": DetectConfig(seed=1),
-    "single": DetectConfig(method="single"),
+    "fast": DetectConfig(top_n=30),
+    "fast-seed1": DetectConfig(top_n=30, seed=1),
+    "fast-seed2": DetectConfig(top_n=30, seed=2),
+    "single": DetectConfig(method="single", top_n=30),
     "fast-top50": DetectConfig(top_n=50),
+    "fast-top50-seed1": DetectConfig(top_n=50, seed=1),
+    "fast-top50-seed2": DetectConfig(top_n=50, seed=2),
+    "fast-top80": DetectConfig(top_n=80),
     "single-top50": DetectConfig(method="single", top_n=50),
-    "quality": DetectConfig(method="quality"),
+    "quality": DetectConfig(method="quality", top_n=30),
 }
 DEFAULT_VARIANTS = ("shipped", "fast", "fast-seed1", "single", "fast-top50")
 

@@ -134,17 +134,28 @@ def average_graph(g: PoserGraph, source: str = "feature_5pt", ra_cfg: RotationAv
     return out
 
 
-def averaging_section(path: Path, source: str = "feature_5pt", split: str | None = None) -> dict:
+def _average_one(args: tuple[PoserGraph, str]) -> tuple[dict, int]:
+    g, source = args
+    r = average_graph(g, source)
+    return r, g.num_cameras
+
+
+def averaging_section(path: Path, source: str = "feature_5pt", split: str | None = None, workers: int = 2) -> dict:
+    import multiprocessing as mp
+
     per: dict[str, list[dict]] = {}
     partial = 0
     t0 = time.perf_counter()
     n = 0
-    for _s, _k, g in iter_posernet_json(path, None if split is None else [split]):
-        r = average_graph(g, source)
-        partial += int(r.pop("_registered")["n"] < g.num_cameras)
-        for key, v in r.items():
-            per.setdefault(key, []).append(v)
-        n += 1
+    todo = ((g, source) for _s, _k, g in iter_posernet_json(path, None if split is None else [split]))
+    with mp.get_context("fork").Pool(max(1, workers)) as pool:
+        for r, n_cams in pool.imap(_average_one, todo, chunksize=8):
+            partial += int(r.pop("_registered")["n"] < n_cams)
+            for key, v in r.items():
+                v.pop("per_image", None)
+                v.pop("definitions", None)
+                per.setdefault(key, []).append(v)
+            n += 1
     res = {k: summarize(v) for k, v in per.items()}
     for v in res.values():
         v.pop("definitions", None)
@@ -291,7 +302,7 @@ def main() -> None:
     print(f"histograms: {png}")
 
     # 3. classical averaging on the raw feature_5pt edges
-    av = averaging_section(test)
+    av = averaging_section(test, workers=a.workers)
     results["averaging"] = av
     print_averaging(av)
 

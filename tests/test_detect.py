@@ -21,7 +21,7 @@ from prago_cli.io.images import list_images
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "tum_fr3_office"
 INTRINSICS = ["--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6"]
-SINGLE = DetectConfig(method="single")  # about 6x faster than Fast: most tests use it
+SINGLE = DetectConfig(method="single")  # 4-6x faster than Fast: most tests use it
 
 
 @pytest.fixture(scope="module")
@@ -78,21 +78,27 @@ def test_the_seed_changes_the_ranking(two_images):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the ranking uses the C library's rand(): glibc's sequence")
 def test_defaults_reproduce_the_shipped_recipe(two_images):
-    """The example's boxes were made with this recipe from a fresh rand() state: the first image's boxes agree."""
+    """The example's boxes were made with the top-30 recipe from a fresh rand() state: the first image's boxes agree."""
     shipped = json.loads((EXAMPLE / "boxes.json").read_text())["images"][two_images[0].name]
-    ours = detect_boxes(two_images[:1], DetectConfig())[0]
+    ours = detect_boxes(two_images[:1], DetectConfig(top_n=30))[0]
     np.testing.assert_allclose(ours.xyxy, np.array(shipped)[:, :4])
     np.testing.assert_allclose(ours.scores, np.array(shipped)[:, 4], atol=1e-3)
+    # the default keeps 50, of which the first 30 are these
+    default = detect_boxes(two_images[:1], DetectConfig())[0]
+    assert len(default) == 50
+    np.testing.assert_array_equal(default.xyxy[:30], ours.xyxy)
 
 
 def test_a_featureless_image_has_no_boxes_and_a_corrupt_one_fails(tmp_path):
     cv2.imwrite(str(tmp_path / "flat.png"), np.full((120, 160, 3), 128, np.uint8))
     boxes = detect_boxes(list_images(tmp_path), SINGLE)
     assert len(boxes) == 1 and len(boxes[0]) == 0
-    bad = tmp_path / "bad.jpg"
-    bad.write_bytes(b"\xff\xd8\xff\xe0" + b"\x00" * 64)
-    with pytest.raises(InputError):
-        detect_boxes(list_images(tmp_path), SINGLE)
+    ok, png = cv2.imencode(".png", np.full((120, 160, 3), 50, np.uint8))
+    (tmp_path / "truncated.png").write_bytes(png.tobytes()[:60])  # a valid header, no pixels
+    images = list_images(tmp_path)
+    for cfg in (SINGLE, DetectConfig(method="single", workers=2)):
+        with pytest.raises(InputError, match="truncated.png"):
+            detect_boxes(images, cfg)
 
 
 def test_nms_keeps_rank_order_and_limit():

@@ -28,13 +28,15 @@ def _console():
 
 def _fail(err: Exception, verbose: int) -> None:
     """Print one line for the error and exit with its documented code."""
+    from rich.markup import escape
+
     console = _console()
-    if isinstance(err, PragoError):
-        console.print(f"[bold red]error:[/] {err}", markup=True, soft_wrap=True)
+    if isinstance(err, PragoError):  # messages may hold brackets (paths, "prago[plot]"): never markup
+        console.print(f"[bold red]error:[/] {escape(str(err))}", soft_wrap=True)
         sys.exit(err.exit_code)
     if verbose:
         traceback.print_exc()
-    console.print(f"[bold red]internal error:[/] {type(err).__name__}: {err} (rerun with -v for the traceback)", soft_wrap=True)
+    console.print(f"[bold red]internal error:[/] {escape(type(err).__name__ + ': ' + str(err))} (rerun with -v for the traceback)", soft_wrap=True)
     sys.exit(EXIT_INTERNAL)
 
 
@@ -158,15 +160,10 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
 
 def _require_plotting(png: Path) -> None:
     """Fail before any work when --plot cannot be served; the message names ``pip install prago[plot]``."""
-    from rich.markup import escape
-
     from prago_cli.errors import InputError
-    from prago_cli.plots import PlotUnavailable, require_matplotlib
+    from prago_cli.plots import require_matplotlib
 
-    try:
-        require_matplotlib()
-    except PlotUnavailable as err:  # _fail prints with rich markup, which would swallow "[plot]"
-        raise PlotUnavailable(escape(err.message)) from None
+    require_matplotlib()
     if not Path(png).absolute().parent.is_dir():
         raise InputError("the folder of the plot does not exist", path=Path(png).absolute().parent)
 
@@ -335,3 +332,10 @@ def _num(v, unit: str = "") -> str:
 from prago_cli.cli_tools import register as _register_tools  # noqa: E402 - the commands around the pipeline
 
 _register_tools(main)
+
+from prago_cli.networks.commands import bench_cmd as _bench_cmd, train_cmd as _train_cmd  # noqa: E402
+from prago_cli.synth.commands import synth as _synth  # noqa: E402
+
+main.add_command(_synth)
+main.add_command(_train_cmd)
+main.add_command(_bench_cmd)

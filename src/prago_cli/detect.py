@@ -6,8 +6,10 @@ OpenCV's selective search (contrib ``ximgproc``) runs on a copy of each image wh
 ``min_area_frac`` and ``max_area_frac`` of the image, aspect ratio at most ``max_aspect``), thinned by
 greedy non-maximum suppression in selective search's rank order and cut to the ``top_n`` first. The
 score of the box of rank ``k`` (0-based) is ``(top_n - k) / top_n``: 1 for the first, monotone in rank.
-With the defaults this is the recipe of the boxes shipped in ``../shared/data`` (Fast mode on a 320-px
-copy, area 2-60 %, aspect <= 4, NMS 0.5, top 30).
+With ``top_n=30`` this is the recipe of the boxes shipped in ``../shared/data`` (Fast mode on a 320-px
+copy, area 2-60 %, aspect <= 4, NMS 0.5, top 30). The default keeps 50: on the 20 TUM subsets of
+``../shared/data`` ``prago run`` did better with 50 than with 30 over three seeds (``bench/bench_detect.py``;
+fountain is at its floor with either), and the first 30 of the 50 are the 30.
 
 Determinism: selective search ranks its regions with ``level * rand()`` (the C library's ``rand``, not
 OpenCV's RNG, so ``cv2.setRNGSeed`` has no effect on it). :func:`detect_boxes` calls ``srand`` with a
@@ -40,13 +42,13 @@ PROGRESS_STAGE = "detect"
 class DetectConfig:
     """Selective-search proposals and their filtering (defaults: the shipped boxes' recipe)."""
 
-    method: str = "fast"  # selective search strategy: "fast" | "single" (about 6x faster) | "quality" (slow)
+    method: str = "fast"  # selective search strategy: "fast" | "single" (4-6x faster) | "quality" (slow)
     max_side_px: int = 320  # longer side of the copy searched (images are never upscaled)
     min_area_frac: float = 0.02  # smallest box, as a fraction of the image area
     max_area_frac: float = 0.60  # largest box, as a fraction of the image area
     max_aspect: float = 4.0  # largest max(w / h, h / w)
     nms_iou: float = 0.5  # a box overlapping a higher-ranked kept box by more IoU is dropped
-    top_n: int = 30  # boxes kept per image
+    top_n: int = 50  # boxes kept per image (the shipped boxes: 30; 50 measured better on TUM, 80 worse)
     seed: int = 0  # seeds selective search's ranking, per image
     workers: int = 1  # images processed in parallel (worker processes); results do not depend on it
 
@@ -94,10 +96,15 @@ def detect_boxes(images: Sequence[ImageInfo], cfg: DetectConfig = DetectConfig()
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(cfg.workers, total), mp_context=ctx, initializer=_init_worker) as pool:
             futures = {pool.submit(_detect_task, task, cfg): task for task in tasks}
-            for done, fut in enumerate(as_completed(futures), 1):
-                results[futures[fut].index] = _unpack(fut.result())
-                if progress:
-                    progress(PROGRESS_STAGE, done, total)
+            try:
+                for done, fut in enumerate(as_completed(futures), 1):
+                    results[futures[fut].index] = _unpack(fut.result())
+                    if progress:
+                        progress(PROGRESS_STAGE, done, total)
+            except BaseException:  # a bad image or an interrupt: do not wait for the rest
+                for fut in futures:
+                    fut.cancel()
+                raise
     return [r if r is not None else ImageBoxes.empty() for r in results]
 
 

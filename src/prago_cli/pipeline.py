@@ -10,6 +10,7 @@ Progress is reported through ``progress(stage, done, total)``; nothing here prin
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -250,6 +251,10 @@ def run(
     timer = _Timer(progress)
     warnings: list[str] = []
     t_start = time.perf_counter()
+    if cfg.networks.refine != "off" or cfg.rotation.method in ("auto", "prago"):
+        # torch takes ~1.4 s to import: do it in the background, behind feature extraction and matching
+        # (OpenCV and numpy release the GIL), so that the networks add little to the run time
+        threading.Thread(target=_import_torch, daemon=True).start()
     with timer.stage("inputs"):
         images = list_images(Path(images_dir))
         boxes_by_index, box_warnings = load_boxes(Path(boxes_path), images, cfg.boxes)
@@ -343,6 +348,13 @@ def _bundle_adjust(models, images, cameras, features, pairs, matches, normalised
             m = ModelResult(m.image_ids, m.cam_from_world, xyz, rgb, errors, kept, m.edges, dict(m.stats))
         out.append(m)
     return out, cameras
+
+
+def _import_torch() -> None:
+    try:
+        import torch  # noqa: F401
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
 
 
 def _load_networks(cfg: RunConfig, num_images: int) -> tuple[dict | None, RunConfig, list[str]]:

@@ -181,10 +181,14 @@ def _draw_graph(ax, scene: _Scene, xy: np.ndarray, fig) -> None:
         lc.set_clim(float(support.min()), float(max(support.max(), support.min() + 1)))
         ax.add_collection(lc)
         fig.colorbar(lc, ax=ax, label=scene.support_label, shrink=0.85)
-    ax.scatter(xy[:, 0], xy[:, 1], s=60, color="tab:red", edgecolor="black", zorder=2)
+    ax.scatter(xy[:, 0], xy[:, 1], s=60, color="tab:red", edgecolor="black", zorder=4)
+    mid = 0.5 * (xy[:, 0].min() + xy[:, 0].max()) if len(xy) else 0.0
     for (x, y), name in zip(xy, scene.names):
-        ax.annotate(_short(name), (x, y), textcoords="offset points", xytext=(5, 5), fontsize=7, zorder=3,
-                    bbox={"boxstyle": "round,pad=0.15", "facecolor": "white", "alpha": 0.75, "edgecolor": "none"})
+        right = x > mid  # labels point inwards, so they stay inside the axes
+        ax.annotate(_short(name), (x, y), textcoords="offset points", xytext=(-6 if right else 6, 6),
+                    ha="right" if right else "left", fontsize=7, zorder=3,
+                    bbox={"boxstyle": "round,pad=0.1", "facecolor": "white", "alpha": 0.6, "edgecolor": "none"})
+    ax.margins(0.15)  # room for the labels
     ax.autoscale_view()
 
 

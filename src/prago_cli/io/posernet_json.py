@@ -402,9 +402,13 @@ def _open_text(path: Path):
 
 
 def _streamable(path: Path) -> bool:
+    """Whether the file has the one-graph-per-line layout of :func:`write_posernet_json`."""
     with _open_text(path) as f:
-        first = f.readline(4096)
-    return first.startswith('{"prago":') and FORMAT in first
+        first = f.readline(1 << 16)
+        second = f.readline(4096).strip()
+    head = first.strip()
+    return (head.startswith('{"prago":') and head.endswith("},") and FORMAT in head
+            and second.startswith('"') and second.endswith("["))
 
 
 def iter_posernet_json(path: Path, splits: Iterable[str] | None = None) -> Iterator[tuple[str, int, PoserGraph]]:
@@ -446,7 +450,7 @@ def _iter_streamed(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, i
             if lineno == 1 or not s or s in ("]", "],", "}", "]}"):
                 continue
             if s.startswith('"') and s.endswith("["):  # '"train": ['
-                split, k = json.loads(s[:-1].rstrip().rstrip(":") ), 0
+                split, k = json.loads(s[:-1].rstrip()[:-1]), 0
                 continue
             if split is None:
                 raise InputError(f"line {lineno}: graph outside a split", path=path)

@@ -35,7 +35,9 @@ def _poses(pair_pose: np.ndarray) -> list[Rigid3]:
 def _run_net(module, graph_inputs) -> np.ndarray:
     import torch
 
-    with torch.no_grad():
+    from prago_cli.networks.apply import single_thread
+
+    with torch.no_grad(), single_thread():
         pose, _ = module(*graph_inputs)
     return pose.numpy().astype(np.float64)
 

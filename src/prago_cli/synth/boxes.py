@@ -239,7 +239,13 @@ def _random_boxes(n: int, width: int, height: int, rng: np.random.Generator, med
 
 
 def _unions(view: FrameView, groups: list[np.ndarray]) -> np.ndarray:
-    return np.array([[view.box[g, 0].min(), view.box[g, 1].min(), view.box[g, 2].max(), view.box[g, 3].max()] for g in groups]).reshape(-1, 4)
+    if not groups:
+        return np.zeros((0, 4))
+    idx = np.concatenate(groups)
+    starts = np.r_[0, np.cumsum([len(g) for g in groups])[:-1]]
+    b = view.box[idx]
+    return np.stack([np.minimum.reduceat(b[:, 0], starts), np.minimum.reduceat(b[:, 1], starts),
+                     np.maximum.reduceat(b[:, 2], starts), np.maximum.reduceat(b[:, 3], starts)], axis=1)
 
 
 def _cluster_groups(scene: Scene, view: FrameView, min_vis: float) -> tuple[list[np.ndarray], list[int]]:
@@ -260,14 +266,11 @@ def _neighbour_unions(view: FrameView, rng: np.random.Generator, n: int) -> list
     if V < 2 or n <= 0:
         return []
     c = 0.5 * (view.box[:, :2] + view.box[:, 2:])
-    d = np.linalg.norm(c[:, None] - c[None], axis=-1)
-    out = []
-    for _ in range(n):
-        a = int(rng.integers(V))
-        k = int(rng.integers(2, 5))
-        nb = np.argsort(d[a])[:k]
-        out.append(nb)
-    return out
+    seeds = rng.integers(V, size=n)
+    ks = rng.integers(2, 5, size=n)
+    d = np.linalg.norm(c[seeds][:, None] - c[None], axis=-1)  # (n, V)
+    order = np.argsort(d, axis=1)
+    return [order[m, : int(ks[m])] for m in range(n)]
 
 
 def detect(scene: Scene, view: FrameView, style: BoxStyle, rng: np.random.Generator) -> Detections:
@@ -309,7 +312,7 @@ def detect(scene: Scene, view: FrameView, style: BoxStyle, rng: np.random.Genera
             clean.append(gb)
             keys.append(np.array([N + cids[k] for k in gsel]))
             scores.append(rng.uniform(0.3, 0.9, len(gsel)))
-        nb = _neighbour_unions(view, rng, int(rng.poisson(6)))
+        nb = _neighbour_unions(view, rng, int(rng.poisson(10)))
         if nb:
             ub = _unions(view, nb)
             boxes.append(_noisy(ub, style.noise_rel, style.noise_px, rng))
@@ -317,8 +320,8 @@ def detect(scene: Scene, view: FrameView, style: BoxStyle, rng: np.random.Genera
             keys.append(np.arange(uniq, uniq - len(nb), -1))
             uniq -= len(nb)
             scores.append(rng.uniform(0.1, 0.8, len(nb)))
-        n_bg = int(rng.poisson(4))
-        n_fp = int(rng.poisson(max(1.0, style.fp_rate * 30)))
+        n_bg = int(rng.poisson(8))
+        n_fp = int(rng.poisson(max(2.0, style.fp_rate * 40)))
         rb = np.concatenate([_random_boxes(n_bg, W, H, rng, 0.45 * math.sqrt(W * H), 0.35),
                              _random_boxes(n_fp, W, H, rng, 0.18 * math.sqrt(W * H), 0.4)])
         if len(rb):
@@ -428,15 +431,17 @@ class MatchStyle:
     spurious_rate: float = 0.03  # unmatched boxes matched to a similar-sized box anyway
 
 
-def match_pool(dets: list[Detections], style: MatchStyle, rng: np.random.Generator) -> "PoolMatches":
+def match_pool(dets: list[Detections], style: MatchStyle, rng: np.random.Generator, max_dup: int = 3) -> "PoolMatches":
     """Oracle decisions for every pair of a pool of frames at once (vectorised).
 
-    For each pair ``a < b`` and each entity (or cluster group) detected in both, the first (best-scored)
-    detection of each frame is matched when the projected box passes the oracle's IoU and the match is not
-    lost (``miss_rate``). The number of spurious matches of unmatched boxes is drawn here too, so that
-    :attr:`PoolMatches.counts` is final; which boxes they join and which true matches are re-associated
-    wrongly is decided by :func:`finalize_pair` for the pairs that end up in a graph (the counts do not
-    change).
+    For each pair ``a < b`` and each entity (or cluster group) detected in both, the oracle projects the
+    first box into the second view (its error relative to its noise-free box carried over) and takes the
+    box of the same entity that the projection overlaps most (among the ``max_dup`` best-scored boxes of
+    that entity in each frame: proposals fire several times on one thing); the pair matches when that IoU
+    reaches ``oracle_iou`` and the match is not lost (``miss_rate``). The number of spurious matches of
+    unmatched boxes is drawn here too, so that :attr:`PoolMatches.counts` is final; which boxes they join
+    and which true matches are re-associated wrongly is decided by :func:`finalize_pair` for the pairs
+    that end up in a graph (the counts do not change).
     """
     F = len(dets)
     sizes = np.array([len(d) for d in dets], dtype=np.int64)
@@ -444,33 +449,52 @@ def match_pool(dets: list[Detections], style: MatchStyle, rng: np.random.Generat
     keys = [d.key for d in dets]
     allk = np.concatenate(keys) if F else np.zeros(0, np.int64)
     uk = np.unique(allk[allk >= 0])
-    idx = np.full((F, len(uk)), -1, dtype=np.int64)
+    idx = np.full((F, len(uk), max_dup), -1, dtype=np.int64)
     for f, k in enumerate(keys):
-        pos = np.flatnonzero(k >= 0)
+        pos = np.flatnonzero(k >= 0)  # detections are sorted by score: earlier = better
         if len(pos) == 0:
             continue
-        u, first = np.unique(k[pos], return_index=True)  # first occurrence = best score
-        idx[f, np.searchsorted(uk, u)] = pos[first]
-    have = idx >= 0
+        col = np.searchsorted(uk, k[pos])
+        order = np.argsort(col, kind="stable")
+        col, pos = col[order], pos[order]
+        first = np.searchsorted(col, col, side="left")
+        rank = np.arange(len(col)) - first
+        ok = rank < max_dup
+        idx[f, col[ok], rank[ok]] = pos[ok]
+    have = idx[:, :, 0] >= 0
     ia, ib = np.triu_indices(F, k=1)
     common = have[ia] & have[ib]  # (pairs, keys)
     pr, kk = np.nonzero(common)
     a, b = ia[pr], ib[pr]
-    ga = off[a] + idx[a, kk]
-    gb = off[b] + idx[b, kk]
     if F:
         xyxy = np.concatenate([d.xyxy for d in dets])
         clean = np.concatenate([d.clean for d in dets])
     else:
         xyxy = clean = np.zeros((0, 4))
-    if len(ga):
-        ca, cb = clean[ga], clean[gb]
-        sa = np.maximum(np.c_[ca[:, 2] - ca[:, 0], ca[:, 3] - ca[:, 1]], 1.0)
-        sb = np.c_[cb[:, 2] - cb[:, 0], cb[:, 3] - cb[:, 1]]
-        proj = cb + (xyxy[ga] - ca) / np.tile(sa, 2) * np.tile(sb, 2)  # a's error carried into view b
-        ok = (box_iou(proj, xyxy[gb]) >= style.oracle_iou) & (rng.random(len(ga)) >= style.miss_rate)
-    else:
-        ok = np.zeros(0, dtype=bool)
+    ok = np.zeros(len(pr), dtype=bool)
+    ga = np.zeros(len(pr), dtype=np.int64)
+    gb = np.zeros(len(pr), dtype=np.int64)
+    if len(pr):
+        da_ = idx[a, kk]  # (T, D)
+        db_ = idx[b, kk]
+        best = np.full(len(pr), -1.0)
+        for u in range(max_dup):
+            for v in range(max_dup):
+                valid = (da_[:, u] >= 0) & (db_[:, v] >= 0)
+                if not valid.any():
+                    continue
+                xa = off[a] + np.maximum(da_[:, u], 0)
+                xb = off[b] + np.maximum(db_[:, v], 0)
+                ca, cb = clean[xa], clean[xb]
+                sa = np.maximum(np.c_[ca[:, 2] - ca[:, 0], ca[:, 3] - ca[:, 1]], 1.0)
+                sb = np.c_[cb[:, 2] - cb[:, 0], cb[:, 3] - cb[:, 1]]
+                proj = cb + (xyxy[xa] - ca) / np.tile(sa, 2) * np.tile(sb, 2)  # a's error carried into view b
+                iou = np.where(valid, box_iou(proj, xyxy[xb]), -1.0)
+                better = iou > best
+                best = np.where(better, iou, best)
+                ga = np.where(better, xa, ga)
+                gb = np.where(better, xb, gb)
+        ok = (best >= style.oracle_iou) & (rng.random(len(pr)) >= style.miss_rate)
     pr, a, b, ga, gb = pr[ok], a[ok], b[ok], ga[ok], gb[ok]
     true_count = np.bincount(pr, minlength=len(ia))
     spare = np.maximum(sizes[ia] - true_count, 0)
@@ -480,9 +504,9 @@ def match_pool(dets: list[Detections], style: MatchStyle, rng: np.random.Generat
     counts[ia, ib] = true_count + spurious
     counts[ib, ia] = counts[ia, ib]
     order = np.argsort(pr, kind="stable")
-    pr, ga, gb = pr[order], ga[order], gb[order]
+    pr, ga, gb, a, b = pr[order], ga[order], gb[order], a[order], b[order]
     starts = np.searchsorted(pr, np.arange(len(ia) + 1))
-    return PoolMatches(counts, ia, ib, starts, ga - off[a[order]], gb - off[b[order]], spurious)
+    return PoolMatches(counts, ia, ib, starts, ga - off[a], gb - off[b], spurious)
 
 
 @dataclass

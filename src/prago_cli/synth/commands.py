@@ -218,7 +218,8 @@ def _render_stats(console, out: dict) -> None:
         head.add_row("regimes", ", ".join(f"{k} {v}" for k, v in out["regimes"].items()))
     console.print(head)
     t = Table(show_edge=False, title="edge errors against ground truth (degrees)")
-    for col in ("source", "edges", "missing", "rot median", "rot p25/p75/p90", "rot >30°", "rot >150°", "tr median", "tr >90°", "graph-mean rot (median)"):
+    t.add_column("source", no_wrap=True, min_width=13)
+    for col in ("edges", "missing", "rot median", "rot p25/p75/p90", "rot >30°", "rot >150°", "tr median", "tr >90°", "graph-mean rot (median)"):
         t.add_column(col, justify="right")
     for name, s in out["sources"].items():
         r = s["rot_err_deg"]

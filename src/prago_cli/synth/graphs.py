@@ -71,16 +71,18 @@ class SynthConfig:
     min_box_matches: int = 3  # matched detections for a covisible pair (an edge)
     mean_edges: float = 15.5  # target mean edge count (the paper: 15.5 of 28)
     edges_sd: float = 3.5  # spread of the per-graph edge-count target
+    edges_bias: float = 1.0  # targets are drawn around mean_edges - edges_bias: a dense pool cannot go below its
+    # sparsest valid choice, which lifts the achieved mean above the target's by about this much (measured)
     single_component: bool = True  # reject graphs whose covisibility graph is disconnected
     box_style: str = "auto"  # auto (by regime) | detector | proposal
     clean_share: float = 0.5  # mixed regime: share of clean graphs
     image_size: tuple[int, int] = (640, 480)  # Kinect
     focal_range: tuple[float, float] = (520.0, 600.0)  # focal length, pixels, drawn per graph
-    pool_frames: int = 18  # frames rendered per attempt to choose the cameras from
-    max_attempts: int = 20  # scenes laid out before a graph gives up (then it raises)
+    pool_frames: int = 28  # frames rendered per attempt to choose the cameras from
+    max_attempts: int = 40  # scenes laid out before a graph gives up (then it raises); parameters are redrawn every 5
     min_keypoints: int = 5  # fewer correspondences: the 5-point estimate is recorded as missing
-    strength_bonus: float = 0.6  # camera choice: preference for frames sharing many detections with the others
-    min_strong_link: int = 5  # camera choice: each camera shares this many matched detections with another (0: off)
+    graphs_per_scene: int = 4  # consecutive graphs sharing one scene and its frames (1: every graph its own scene)
+    min_shared_points: int = 120  # camera choice: each camera sees this many texture points with another one (0: off)
 
     def __post_init__(self) -> None:
         if self.regime not in REGIMES:
@@ -104,6 +106,7 @@ class KeypointParams:
     outlier_spread: float = 0.15  # per box pair, the share is drawn around outlier_rate with this deviation
     structured_share: float = 0.7  # of those, re-assigned to another seen point (rest: anywhere in the box)
     twin_rate: float = 0.7  # chance that a look-alike point of a wrongly matched cluster member is matched
+    cross_share: float = 0.2  # of the outliers, re-assigned into another matched box of the second image
 
 
 @dataclass(frozen=True)
@@ -114,6 +117,7 @@ class SolverParams:
     threshold_px: float = 1.0  # inlier threshold (Sampson), pixels
     confidence: float = 0.999
     max_iters: tuple[int, int] = (1000, 1000)  # RANSAC iteration budget, drawn per edge in this range
+    focal_scale: float = 1.0  # the solver's focal length over the true one (calibration error)
 
 
 @dataclass(frozen=True)
@@ -142,8 +146,8 @@ def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(rng.uniform(lo, hi))
 
 
-def sample_params(rng: np.random.Generator, cfg: SynthConfig, family: str | None = None) -> GraphParams:
-    """Draw the family, the regime and all measurement parameters of one graph."""
+def _scene_level(rng: np.random.Generator, cfg: SynthConfig, family: str | None = None) -> dict:
+    """Family, regime, camera, scene, boxes and oracle: what the graphs of one scene share."""
     family = family or str(cfg.families[int(rng.integers(len(cfg.families)))])
     regime = cfg.regime
     if regime == "mixed":
@@ -159,32 +163,50 @@ def sample_params(rng: np.random.Generator, cfg: SynthConfig, family: str | None
     boxes = BoxStyle(
         kind=kind, det_rate=_u(rng, 0.9, 1.4), min_vis=_u(rng, 0.2, 0.4), noise_rel=_u(rng, 0.03, 0.10),
         noise_px=_u(rng, 2.0, 4.0), fp_rate=_u(rng, 0.1, 0.3), merge_rate=_u(rng, 0.05, 0.15),
-        group_rate=_u(rng, 0.1, 0.4), part_rate=_u(rng, 0.5, 1.5), dup_rate=_u(rng, 0.8, 2.0),
+        group_rate=_u(rng, 0.1, 0.4), part_rate=_u(rng, 0.5, 1.5), dup_rate=_u(rng, 1.0, 2.5),
         max_boxes=30 if proposal else 40,
     )
     match = MatchStyle(oracle_iou=_u(rng, 0.3, 0.5), miss_rate=_u(rng, 0.02, 0.10), wrong_rate=_u(rng, 0.05, 0.15),
                        spurious_rate=_u(rng, 0.0, 0.02))
     if regime == "paper":
         scene = SceneParams(
-            object_scale=_u(rng, 0.8, 1.2), cluster_scale=_u(rng, 0.6, 1.4), texture_median=float(np.exp(rng.uniform(np.log(40.0), np.log(100.0)))),
-            texture_sigma=_u(rng, 0.7, 1.1), texture_max=80, structure_density=_u(rng, 2.0, 10.0),
-            region_density=_u(rng, 10.0, 50.0), num_trajectories=int(rng.integers(2, 4)), pause_prob=_u(rng, 0.1, 0.5),
+            object_scale=_u(rng, 0.8, 1.2), cluster_scale=_u(rng, 0.6, 1.4),
+            texture_median=float(np.exp(rng.uniform(np.log(30.0), np.log(90.0)))), texture_sigma=_u(rng, 0.7, 1.1),
+            texture_max=80, structure_density=_u(rng, 5.0, 20.0), region_density=_u(rng, 10.0, 50.0),
+            num_trajectories=int(rng.integers(3, 5)), pause_prob=_u(rng, 0.1, 0.5),
         )
-        kp = KeypointParams(repeatability=_u(rng, 0.6, 0.85), noise_px=_u(rng, 1.0, 1.5), outlier_rate=_u(rng, 0.25, 0.45), outlier_spread=0.15,
-                            structured_share=_u(rng, 0.5, 0.9), twin_rate=_u(rng, 0.4, 0.9))
-        solver = SolverParams("ransac", threshold_px=_u(rng, 1.0, 2.0), confidence=0.999, max_iters=(150, 400))
     else:
         scene = SceneParams(
-            object_scale=_u(rng, 0.8, 1.2), cluster_scale=_u(rng, 0.6, 1.4), texture_median=float(np.exp(rng.uniform(np.log(30.0), np.log(150.0)))),
-            texture_sigma=_u(rng, 0.6, 1.0), texture_max=300, structure_density=_u(rng, 4.0, 20.0),
-            region_density=_u(rng, 40.0, 150.0), num_trajectories=int(rng.integers(2, 4)),
+            object_scale=_u(rng, 0.8, 1.2), cluster_scale=_u(rng, 0.6, 1.4),
+            texture_median=float(np.exp(rng.uniform(np.log(30.0), np.log(150.0)))), texture_sigma=_u(rng, 0.6, 1.0),
+            texture_max=300, structure_density=_u(rng, 4.0, 20.0), region_density=_u(rng, 40.0, 150.0),
+            num_trajectories=int(rng.integers(3, 5)), pause_prob=_u(rng, 0.1, 0.5),
         )
-        kp = KeypointParams(repeatability=_u(rng, 0.35, 0.8), noise_px=_u(rng, 0.4, 0.9), outlier_rate=_u(rng, 0.05, 0.3), outlier_spread=0.1,
-                            structured_share=_u(rng, 0.2, 0.6), twin_rate=_u(rng, 0.4, 0.9))
+    return dict(regime=regime, family=family, focal=focal, principal=principal, scene=scene, boxes=boxes, match=match,
+                jitter_deg=_u(rng, 1.0, 3.0))
+
+
+def _graph_level(rng: np.random.Generator, cfg: SynthConfig, regime: str) -> dict:
+    """Keypoints, 5-point solver and edge-count target: drawn for every graph."""
+    if regime == "paper":
+        kp = KeypointParams(repeatability=_u(rng, 0.6, 0.85), noise_px=_u(rng, 1.0, 1.5), outlier_rate=_u(rng, 0.22, 0.42),
+                            outlier_spread=0.15, structured_share=_u(rng, 0.5, 0.9), twin_rate=_u(rng, 0.6, 1.0),
+                            cross_share=_u(rng, 0.1, 0.5))
+        solver = SolverParams("ransac", threshold_px=_u(rng, 1.0, 2.0), confidence=0.999, max_iters=(40, 200))
+    else:
+        kp = KeypointParams(repeatability=_u(rng, 0.35, 0.8), noise_px=_u(rng, 0.3, 0.8), outlier_rate=_u(rng, 0.05, 0.3),
+                            outlier_spread=0.1, structured_share=_u(rng, 0.2, 0.6), twin_rate=_u(rng, 0.4, 0.9))
         solver = SolverParams("magsac", threshold_px=1.0, confidence=0.9999, max_iters=(10000, 10000))
     n_pairs = cfg.num_cameras * (cfg.num_cameras - 1) // 2
-    target = int(np.clip(round(rng.normal(cfg.mean_edges * n_pairs / 28.0, cfg.edges_sd)), cfg.num_cameras - 1, n_pairs))
-    return GraphParams(regime, family, focal, principal, scene, boxes, match, kp, solver, _u(rng, 1.0, 3.0), target)
+    mean = (cfg.mean_edges - cfg.edges_bias) * n_pairs / 28.0
+    target = int(np.clip(round(rng.normal(mean, cfg.edges_sd)), cfg.num_cameras - 1, n_pairs))
+    return dict(keypoints=kp, solver=solver, target_edges=target)
+
+
+def sample_params(rng: np.random.Generator, cfg: SynthConfig, family: str | None = None) -> GraphParams:
+    """Draw the family, the regime and all measurement parameters of one graph (scene and graph level)."""
+    sc = _scene_level(rng, cfg, family)
+    return GraphParams(**sc, **_graph_level(rng, cfg, sc["regime"]))
 
 
 # ------------------------------------------------------------------------------------------- frames
@@ -227,14 +249,14 @@ def _pool(scene: Scene, cfg: SynthConfig, p: GraphParams, K: np.ndarray, rng: np
     return frames
 
 
-def _select(adj: np.ndarray, n: int, target: int, rng: np.random.Generator, restarts: int = 24,
+def _select(adj: np.ndarray, n: int, target: int, rng: np.random.Generator, restarts: int = 8,
             strength: np.ndarray | None = None, bonus: float = 0.0, min_strong: int = 0) -> list[int] | None:
     """``n`` pool frames, connected in ``adj``, whose edge count is closest to ``target`` (randomised greedy).
 
-    With ``strength`` (matched detections per pair), a candidate's distance to the wanted number of new
-    edges is lowered by ``bonus`` per log-count of its strongest link into the selection: among frames
-    that keep the edge count on course, those that share more with the selection are preferred; with
-    ``min_strong``, a frame joins only through a link of at least that many matched detections.
+    With ``strength`` (per pair: texture points both frames see) and ``min_strong``, a frame joins only
+    through a partner it shares at least ``min_strong`` of them with, so that no camera hangs on weak
+    edges alone (the frames of a 7-Scenes graph film the same textured scene); ``bonus`` (default 0)
+    prefers candidates with strong links.
     """
     F = len(adj)
     A = adj.astype(np.int64)
@@ -269,20 +291,53 @@ def _select(adj: np.ndarray, n: int, target: int, rng: np.random.Generator, rest
             best, best_gap = sel, g
             if g == 0:
                 break
+    if best is not None and best_gap:
+        best, best_gap = _improve(best, A, strong, target, rng)
     return best
 
 
+def _valid(sel: list[int], A: np.ndarray, strong: np.ndarray | None) -> bool:
+    sub = A[np.ix_(sel, sel)] > 0
+    if strong is not None and not strong[np.ix_(sel, sel)].any(1).all():
+        return False
+    return _connected(sub)
+
+
+def _improve(sel: list[int], A: np.ndarray, strong: np.ndarray | None, target: int, rng: np.random.Generator,
+             tries: int = 60) -> tuple[list[int], int]:
+    """Swap frames in and out to bring the edge count nearer ``target``, keeping the selection valid."""
+    F = len(A)
+    sel = list(sel)
+    edges = int(A[np.ix_(sel, sel)].sum() // 2)
+    gap = abs(edges - target)
+    mask = np.zeros(F, dtype=bool)
+    mask[sel] = True
+    out_pool = np.flatnonzero(~mask)
+    if len(out_pool) == 0:
+        return sel, gap
+    for _ in range(tries):
+        if gap == 0:
+            break
+        k = int(rng.integers(len(sel)))
+        c = int(out_pool[int(rng.integers(len(out_pool)))])
+        rest = sel[:k] + sel[k + 1:]
+        new_edges = edges - int(A[sel[k], rest].sum()) + int(A[c, rest].sum())
+        if abs(new_edges - target) >= gap:
+            continue
+        cand = rest + [c]
+        if _valid(cand, A, strong):
+            out_pool[out_pool == c] = sel[k]
+            sel, edges, gap = cand, new_edges, abs(new_edges - target)
+    return sel, gap
+
+
 def _connected(adj: np.ndarray) -> bool:
+    """Whether the (n, n) boolean adjacency is connected (repeated squaring of the reachability matrix)."""
     n = len(adj)
-    seen = np.zeros(n, dtype=bool)
-    stack = [0]
-    seen[0] = True
-    while stack:
-        a = stack.pop()
-        for b in np.flatnonzero(adj[a] & ~seen):
-            seen[b] = True
-            stack.append(int(b))
-    return bool(seen.all())
+    reach = (adj | np.eye(n, dtype=bool)).astype(np.uint8)
+    for _ in range(max(1, int(math.ceil(math.log2(max(n, 2)))))):
+        reach = ((reach @ reach) > 0).astype(np.uint8)
+    return bool(reach[0].all())
 
 
 # ------------------------------------------------------------------------------------------- keypoints and 5-point
@@ -352,14 +407,20 @@ def _correspondences(scene: Scene, fa: _Frame, fb: _Frame, oa, ob, pairs: np.nda
         if len(out):
             seen_idx = np.flatnonzero(seen_b)
             in_b = _inside(uv_b[seen_idx], bb) if len(seen_idx) else np.zeros((0, len(pairs)), bool)
-            for m_ in out:
-                l = int(owner_box[m_])
-                box = bb[l]
-                cand = seen_idx[in_b[:, l]] if len(seen_idx) else seen_idx
-                if len(cand) > 1 and rng.random() < kp.structured_share:
-                    xb[m_] = uv_b[int(cand[int(rng.integers(len(cand)))])]
-                else:
-                    xb[m_] = rng.uniform(box[:2], box[2:])
+            # candidates per box pair: the seen points inside the partner box, flattened with offsets
+            cols, rows = np.nonzero(in_b.T)
+            n_per = np.bincount(cols, minlength=len(pairs))
+            first = np.r_[0, np.cumsum(n_per)[:-1]]
+            l = owner_box[out].copy()
+            # some matches leave their box pair: SuperGlue matched them to a point of another matched box
+            cross = rng.random(len(out)) < kp.cross_share
+            l[cross] = rng.integers(0, len(pairs), int(cross.sum()))
+            box = bb[l]
+            anywhere = box[:, :2] + rng.random((len(out), 2)) * (box[:, 2:] - box[:, :2])
+            pick = first[l] + np.floor(rng.random(len(out)) * np.maximum(n_per[l], 1)).astype(np.int64)
+            structured = (n_per[l] > 1) & (rng.random(len(out)) < kp.structured_share)
+            other = uv_b[seen_idx[rows[np.minimum(pick, max(len(rows) - 1, 0))]]] if len(rows) else anywhere
+            xb[out] = np.where(structured[:, None], other, anywhere)
             counts["outlier_keypoints"] = int(len(out))
     return xa, xb, counts
 
@@ -388,7 +449,7 @@ def five_point(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, sp: SolverParams, 
     budget = int(max_iters if max_iters is not None else sp.max_iters[1])
     if len(xa) < 5:
         return None, 0, "too_few_points"
-    f = 0.5 * (K[0, 0] + K[1, 1])
+    f = 0.5 * (K[0, 0] + K[1, 1]) * sp.focal_scale
     c = K[:2, 2]
     if sp.method == "magsac":
         cfg = TwoViewConfig(method="magsac", threshold_px=sp.threshold_px, confidence=sp.confidence, max_iters=budget)
@@ -421,40 +482,90 @@ def five_point(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, sp: SolverParams, 
 # ------------------------------------------------------------------------------------------- graphs
 
 
-def generate_graph(index: int, seed: int = 0, split: str = "train", cfg: SynthConfig = SynthConfig()) -> PoserGraph:
-    """Graph ``index`` of ``split`` (deterministic in ``(seed, split, index, cfg)``)."""
-    rng = np.random.default_rng(graph_seed(seed, split, index))
-    p = sample_params(rng, cfg)
-    W, H = cfg.image_size
+@dataclass
+class _Bank:
+    """A scene, its pool of rendered frames with their boxes, and the oracle's matches of every pool pair."""
+
+    p: GraphParams  # the scene-level fields hold; the graph-level ones are redrawn per graph
+    scene: Scene
+    K: np.ndarray
+    frames: list[_Frame]
+    pool: object  # PoolMatches
+    adj: np.ndarray
+    common: np.ndarray  # (F, F) texture points seen by both frames (before keypoint detection)
+    tag: str  # names the scene in image paths
+
+
+def _make_bank(rng: np.random.Generator, cfg: SynthConfig, p: GraphParams, tag: str) -> _Bank:
     K = np.array([[p.focal, 0.0, p.principal[0]], [0.0, p.focal, p.principal[1]], [0.0, 0.0, 1.0]])
+    scene = make_scene(p.family, rng, p.scene)
+    frames = _pool(scene, cfg, p, K, rng)
+    pool = match_pool([f.det for f in frames], p.match, rng)
+    seen = np.array([visible_points(scene, f.view, f.R, f.t, K)[0] for f in frames], dtype=np.float32).reshape(len(frames), -1)
+    common = (seen @ seen.T).astype(np.int64)
+    return _Bank(p, scene, K, frames, pool, pool.counts >= cfg.min_box_matches, common, tag)
+
+
+_BANKS: dict[tuple, _Bank] = {}  # per process: the scenes of the last few graph indices
+
+
+def _shared_bank(seed: int, split: str, scene_index: int, cfg: SynthConfig) -> _Bank:
+    """The scene shared by graphs ``scene_index * graphs_per_scene ...`` (deterministic, cached per process)."""
+    key = (int(seed), split, int(scene_index), cfg)
+    bank = _BANKS.get(key)
+    if bank is None:
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, SPLIT_CODES.get(split, 3), int(scene_index), 7]))
+        bank = _make_bank(rng, cfg, sample_params(rng, cfg), f"scene-{split}-{scene_index:06d}")
+        while len(_BANKS) >= 2:
+            _BANKS.pop(next(iter(_BANKS)))
+        _BANKS[key] = bank
+    return bank
+
+
+def _choose(bank: _Bank, p: GraphParams, cfg: SynthConfig, rng: np.random.Generator) -> list[int] | None:
+    sel = _select(bank.adj, cfg.num_cameras, p.target_edges, rng, strength=bank.common, min_strong=cfg.min_shared_points)
+    if sel is None or (cfg.single_component and not _connected(bank.adj[np.ix_(sel, sel)])):
+        return None
+    return sel
+
+
+def generate_graph(index: int, seed: int = 0, split: str = "train", cfg: SynthConfig = SynthConfig()) -> PoserGraph:
+    """Graph ``index`` of ``split`` (deterministic in ``(seed, split, index, cfg)``).
+
+    With ``cfg.graphs_per_scene = G > 1`` graphs ``G s .. G s + G - 1`` share scene ``s`` (its layout, texture,
+    trajectories, boxes: as 7-Scenes' graphs share scenes and frames) and differ in their cameras, keypoints,
+    5-point draws and edge-count target; a graph whose shared scene cannot give it a valid camera set lays
+    out scenes of its own.
+    """
+    rng = np.random.default_rng(graph_seed(seed, split, index))
     n = cfg.num_cameras
-    chosen = None
+    chosen, bank, p = None, None, None
     attempts = 0
-    for attempts in range(1, cfg.max_attempts + 1):
-        scene = make_scene(p.family, rng, p.scene)
-        frames = _pool(scene, cfg, p, K, rng)
-        pool = match_pool([f.det for f in frames], p.match, rng)
-        adj = pool.counts >= cfg.min_box_matches
-        sel = _select(adj, n, p.target_edges, rng, strength=pool.counts, bonus=cfg.strength_bonus, min_strong=cfg.min_strong_link)
-        if sel is None:
-            continue
-        sub = adj[np.ix_(sel, sel)]
-        if cfg.single_component and not _connected(sub):
-            continue
-        n_edges = int(sub.sum() // 2)
-        if abs(n_edges - p.target_edges) > 4 and attempts < cfg.max_attempts // 2:
-            continue  # this pool cannot get near the target: a new scene gives the target distribution a chance
-        chosen = sel
-        break
+    if cfg.graphs_per_scene > 1:
+        bank = _shared_bank(seed, split, index // cfg.graphs_per_scene, cfg)
+        p = dataclasses.replace(bank.p, **_graph_level(rng, cfg, bank.p.regime))
+        chosen = _choose(bank, p, cfg, rng)
+        attempts = 1
+    if chosen is None:
+        p = sample_params(rng, cfg)
+        for attempts in range(attempts + 1, attempts + cfg.max_attempts + 1):
+            if attempts % 5 == 0:  # this draw of the parameters may not allow the graph: draw them again
+                p = sample_params(rng, cfg)
+            bank = _make_bank(rng, cfg, p, f"scene-{split}-g{index:06d}-{attempts}")
+            chosen = _choose(bank, p, cfg, rng)
+            if chosen is not None:
+                break
     if chosen is None:
         raise RuntimeError(f"graph {index}: no connected {n}-camera graph in {cfg.max_attempts} scenes")
+    scene, frames, pool, K = bank.scene, bank.frames, bank.pool, bank.K
+    W, H = cfg.image_size
     order = [chosen[k] for k in rng.permutation(n)]  # JSON camera order, unrelated to time
     fr = [frames[k] for k in order]
     cameras, dets, seqs = [], [], []
     for k, f in enumerate(fr):
         frame_no = int(round(f.time * 30.0))
         cid = f"{f.traj + 1}-{frame_no}"  # sequence-frame
-        path = f"synth/{p.family}/scene-{split}-{index:06d}/seq-{f.traj + 1:02d}/frame-{frame_no:06d}.color.png"
+        path = f"synth/{p.family}/{bank.tag}/seq-{f.traj + 1:02d}/frame-{frame_no:06d}.color.png"
         cameras.append(PoserCamera(cid, f.world_from_cam, K.copy(), W, H, path))
         dets.append(f.det.xyxy)
         seqs.append(f.traj + 1)
@@ -478,11 +589,11 @@ def generate_graph(index: int, seed: int = 0, split: str = "train", cfg: SynthCo
             edges.append(_edge(scene, fr[i], fr[j], obs[i], obs[j], i, j, pairs, wr, K, p, cfg, rng))
     meta = {
         "generator": "prago synth", "family": p.family, "regime": p.regime, "split": split, "index": int(index),
-        "box_style": p.boxes.kind, "target_edges": p.target_edges, "attempts": attempts,
+        "scene": bank.tag, "box_style": p.boxes.kind, "target_edges": p.target_edges, "attempts": attempts,
         "params": _rounded(dataclasses.asdict(p)),
     }
     return PoserGraph(cameras=cameras, detections=dets, covisibility=cov, edges=edges, detection_seq=seqs,
-                      origin={"file": f"synth/{p.family}", "id": int(index)}, meta=meta)
+                      origin={"file": f"synth/{p.family}/{bank.tag}", "id": int(index)}, meta=meta)
 
 
 def _edge(scene, fa, fb, oa, ob, i, j, pairs, wrong, K, p: GraphParams, cfg: SynthConfig, rng) -> PoserEdge:
@@ -568,7 +679,8 @@ def generate_graphs(
         return
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
     ctx = mp.get_context(method)
-    chunk = max(1, min(16, num // (workers * 8)))
+    G = max(1, cfg.graphs_per_scene)
+    chunk = G * max(1, min(4, num // (workers * 8 * G)))  # whole scenes per task: each worker lays a scene out once
     with ctx.Pool(processes=workers, initializer=_init_worker) as pool:
         for k, g in enumerate(pool.imap(_work, todo, chunksize=chunk)):
             yield g

@@ -47,6 +47,7 @@ KIND_NAMES = ("object", "furniture", "wall_item", "region", "part", "surface", "
 
 _SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)  # (8, 3)
 UP = np.array([0.0, 0.0, 1.0])
+FACING_PROB = 0.5  # share of clusters whose members alternate by 180 degrees of yaw (facing each other)
 
 
 @dataclass(frozen=True)
@@ -198,9 +199,9 @@ FAMILIES: dict[str, FamilySpec] = {
     "kitchen": FamilySpec("kitchen", (2.8, 4.5), (3.0, 5.0), (2.4, 2.8), (22, 40), (1, 3), (0.86, 0.94),
                           ((1.5, 3.0), (0.58, 0.65)), 0.85, _KITCHEN_TOP, _KITCHEN_FLOOR, _KITCHEN_WALL,
                           (0.55, 0.2, 0.25), (1.2, 1.8), (0.9, 2.5)),
-    "living": FamilySpec("living", (3.5, 5.5), (3.5, 6.0), (2.5, 3.0), (20, 35), (1, 2), (0.40, 0.50),
+    "living": FamilySpec("living", (3.5, 5.0), (3.5, 5.5), (2.5, 3.0), (20, 35), (1, 2), (0.40, 0.50),
                          ((0.8, 1.4), (0.5, 0.8)), 0.3, _LIVING_TOP, _LIVING_FLOOR, _WALL_COMMON,
-                         (0.35, 0.45, 0.2), (1.0, 1.7), (1.2, 3.2)),
+                         (0.35, 0.45, 0.2), (1.0, 1.7), (1.0, 2.6)),
     "tabletop": FamilySpec("tabletop", (3.0, 4.0), (3.0, 4.0), (2.4, 2.8), (24, 40), (1, 1), (0.70, 0.80),
                            ((1.2, 2.0), (0.7, 1.0)), 0.0, _TABLETOP_TOP, _OFFICE_FLOOR, _WALL_COMMON,
                            (0.8, 0.1, 0.1), (1.0, 1.6), (0.5, 1.4)),
@@ -359,7 +360,7 @@ class _Builder:
 
 
 def _rand(rng: np.random.Generator, lo, hi) -> np.ndarray:
-    return rng.uniform(np.asarray(lo, float), np.asarray(hi, float))
+    return np.array([lo[0], lo[1], lo[2]]) + rng.random(3) * (np.array([hi[0], hi[1], hi[2]]) - np.array([lo[0], lo[1], lo[2]]))
 
 
 def _free_on_floor(b: _Builder, x: float, y: float, r: float) -> bool:
@@ -385,9 +386,15 @@ def _inward(wall: int) -> np.ndarray:
     return {0: np.array([0.0, 1.0]), 1: np.array([-1.0, 0.0]), 2: np.array([0.0, -1.0]), 3: np.array([1.0, 0.0])}[wall]
 
 
+_CUM_WEIGHTS: dict[int, np.ndarray] = {}
+
+
 def _pick(rng: np.random.Generator, items: tuple[Item, ...]) -> Item:
-    w = np.array([it.weight for it in items])
-    return items[int(rng.choice(len(items), p=w / w.sum()))]
+    cum = _CUM_WEIGHTS.get(id(items))
+    if cum is None:
+        w = np.array([it.weight for it in items])
+        cum = _CUM_WEIGHTS.setdefault(id(items), np.cumsum(w / w.sum()))
+    return items[min(int(np.searchsorted(cum, rng.random(), side="right")), len(items) - 1)]
 
 
 def _cluster_size(rng: np.random.Generator, item: Item, params: SceneParams) -> int:
@@ -463,6 +470,7 @@ def _place_on_support(b: _Builder, rng: np.random.Generator, support: int, item:
     start = rng.uniform(-0.8, 0.8, 2) * sh[:2]
     placed = 0
     yaw0 = syaw + rng.choice([0.0, math.pi / 2, math.pi, -math.pi / 2]) + rng.normal(0, 0.3)
+    facing = rng.random() < FACING_PROB  # look-alikes facing each other (chairs at a table, chess pieces)
     tex = texture_of.setdefault(("c", cluster) if cluster >= 0 else ("e", len(b.rows)), len(texture_of))
     for m in range(count):
         size = base * rng.uniform(0.97, 1.03, 3) if count > 1 else base
@@ -471,7 +479,7 @@ def _place_on_support(b: _Builder, rng: np.random.Generator, support: int, item:
             continue
         c, s = math.cos(syaw), math.sin(syaw)
         xy = sc[:2] + np.array([c * local[0] - s * local[1], s * local[0] + c * local[1]])
-        yaw = yaw0 + (rng.normal(0, 0.15) if count > 1 else rng.normal(0, 0.5))
+        yaw = yaw0 + (rng.normal(0, 0.15) + (math.pi if facing and m % 2 else 0.0) if count > 1 else rng.normal(0, 0.5))
         k = b.add(item.name, [xy[0], xy[1], top + size[2] / 2], size / 2, yaw, item.kind, item.objectness,
                   cluster=cluster, texture=tex)
         _add_parts(b, rng, k, item)
@@ -508,6 +516,7 @@ def _place_on_floor(b: _Builder, rng: np.random.Generator, room: np.ndarray, ite
     step = max(base[0], base[1]) * rng.uniform(1.1, 1.6)
     start = rng.uniform([0.4, 0.4], room[:2] - 0.4)
     yaw0 = rng.uniform(-math.pi, math.pi)
+    facing = rng.random() < FACING_PROB
     for m in range(count):
         size = base * rng.uniform(0.97, 1.03, 3) if count > 1 else base
         xy = start + m * step * np.array([math.cos(direction), math.sin(direction)])
@@ -519,7 +528,7 @@ def _place_on_floor(b: _Builder, rng: np.random.Generator, room: np.ndarray, ite
         if item.place != "floor_flat":
             b.floor_discs.append((xy[0], xy[1], r))
         z0 = float(scene_floor(xy))
-        yaw = yaw0 + (rng.normal(0, 0.2) if count > 1 else 0.0)
+        yaw = yaw0 + (rng.normal(0, 0.2) + (math.pi if facing and m % 2 else 0.0) if count > 1 else 0.0)
         k = b.add(item.name, [xy[0], xy[1], z0 + size[2] / 2], size / 2, yaw, item.kind, item.objectness,
                   cluster=cluster, texture=tex, flat=item.place == "floor_flat")
         _add_parts(b, rng, k, item)
@@ -748,8 +757,9 @@ def _add_texture(scene: Scene, rows: list[dict], rng: np.random.Generator, param
     fa = fa * allowed
     total_area = fa.sum(1)
     med = params.texture_median * np.sqrt(total_area / 0.1)
-    n = np.clip(np.round(rng.lognormal(np.log(np.maximum(med, 0.5)), params.texture_sigma)), 0, params.texture_max)
-    n = np.where(np.isin(kind, (SURFACE, STEP)), np.minimum(2 * n, 3 * params.texture_max), n)
+    n = np.round(rng.lognormal(np.log(np.maximum(med, 0.5)), params.texture_sigma))
+    big = np.isin(kind, (SURFACE, STEP, FURNITURE))  # large surfaces: the cap grows with them
+    n = np.where(big, np.minimum(n, 3 * params.texture_max), np.minimum(n, params.texture_max))
     n_reg = np.minimum(rng.poisson(params.region_density * fa[:, 2] * rng.lognormal(0.0, 0.5, len(reps))), 3 * params.texture_max)
     n = np.where(region, n_reg, n).astype(np.int64)
     P = int(n.sum())
@@ -851,7 +861,7 @@ def _camera_positions(scene: Scene, rng: np.random.Generator, spec: FamilySpec, 
     if scene.family == "corridor":
         xy = np.stack([rng.uniform(0.35 * L[0], 0.65 * L[0], (K, m)), rng.uniform(0.3, L[1] - 0.3, (K, m))], axis=2)
     else:
-        spread = 0.8 if scene.family == "tabletop" else 0.6
+        spread = 0.6 if scene.family == "tabletop" else 0.45
         ang = heading + rng.normal(0.0, spread, (K, m))
         r = rng.uniform(*spec.cam_distance, (K, m))
         base = np.broadcast_to(focus[:2], (K, 2)) if scene.family == "tabletop" else targets[:, :2]
@@ -875,7 +885,7 @@ def make_trajectory(scene: Scene, rng: np.random.Generator, params: SceneParams 
     """A handheld sequence: keyframes every 2-4 s, each a camera centre near a look-at target.
 
     The sequence has a focus (mostly the scene's region of interest) whose surroundings it films with
-    probability 0.75 per keyframe (else anywhere in the scene), so the sequences of one scene overlap
+    probability 0.7 per keyframe (else anywhere in the scene), so the sequences of one scene overlap
     partly, as 7-Scenes' sequences do.
     """
     spec = FAMILIES[scene.family]
@@ -885,7 +895,7 @@ def make_trajectory(scene: Scene, rng: np.random.Generator, params: SceneParams 
     K = max(2, int(math.ceil(duration / dt)) + 1)
     key_t = np.arange(K) * dt
     # most sequences of a scene film its region of interest (7-Scenes: one desk, one kitchen corner)
-    focus = scene.focus if rng.random() < 0.8 else pts[int(rng.choice(len(pts), p=w))]
+    focus = scene.focus if rng.random() < 0.5 else pts[int(rng.choice(len(pts), p=w))]
     if scene.family == "tabletop":  # everything revolves around the table
         tops = scene.centre[scene.kind == SURFACE]
         if len(tops):
@@ -893,14 +903,14 @@ def make_trajectory(scene: Scene, rng: np.random.Generator, params: SceneParams 
     # people film a scene from its open side: headings around the direction from the focus to the room centre
     to_centre = scene.room[:2] / 2 - focus[:2]
     heading = math.atan2(to_centre[1], to_centre[0]) if np.linalg.norm(to_centre) > 0.3 else rng.uniform(-math.pi, math.pi)
-    heading += rng.normal(0.0, 0.6)
+    heading += rng.normal(0.0, 0.5)
     blockers = np.flatnonzero(scene.occluder & (scene.half[:, 2] > 0.2) & np.isin(scene.kind, (OBJECT, FURNITURE, SURFACE)))
     near = np.flatnonzero(np.linalg.norm(pts - focus, axis=1) < 1.2)
     if len(near) == 0:
         near = np.arange(len(pts))
     t_near = pts[rng.choice(near, size=K, p=w[near] / w[near].sum())]
     t_any = pts[rng.choice(len(pts), size=K, p=w)]
-    targets = np.where((rng.random(K) < 0.75)[:, None], t_near, t_any) + rng.normal(0, 0.15, (K, 3))
+    targets = np.where((rng.random(K) < 0.7)[:, None], t_near, t_any) + rng.normal(0, 0.15, (K, 3))
     positions = _camera_positions(scene, rng, spec, targets, focus, heading, blockers)
     heights = rng.uniform(*spec.cam_height, K)
     max_step = 0.5 * dt
