@@ -11,7 +11,10 @@
    (do not measure anything else meanwhile).
 2. **The issue's statistics** on those graphs (``prago synth stats``): cameras, edges, connectivity,
    boxes, matched detections, ``feature_5pt`` / ``bb_centre_5pt`` errors; the histogram PNG.
-3. **Classical averaging on the raw ``feature_5pt`` edges**: robust IRLS rotation averaging
+3. **Support vs error**: ``feature_5pt`` rotation error by inlier count, for the default (paper) set and
+   for ``--box-graphs`` graphs of the ``clean`` regime (sub-degree errors on well-supported pairs, wrong
+   weak edges), with the clean set's statistics.
+4. **Classical averaging on the raw ``feature_5pt`` edges**: robust IRLS rotation averaging
    (``rotation_averaging.average_rotations``, edge weights = inlier counts), BATA on the resulting
    rotations (``translation_averaging``), EIG-SE3 on rotations (unweighted, as the paper's baseline), and
    EIG-SE3 on full poses with ground-truth translation norms (an oracle, for reference). Per graph
@@ -19,7 +22,7 @@
    outside the largest component of the estimated edges count as unregistered (180 degrees). Reported as
    the paper does: median over graphs of the per-graph mean error, and the share of graphs below
    3/5/10/30/45 degrees.
-4. **Real vs synthetic boxes**: count per image, size, aspect, overlap of the proposals in
+5. **Real vs synthetic boxes**: count per image, size, aspect, overlap of the proposals in
    ``../shared/data/*/boxes.json``, and matched boxes per image pair from prago's own association on real
    SIFT matches (``features`` + ``box_association``), beside the synthetic detector-like and proposal-like
    boxes (``--box-style``), 200 graphs each. Needs ``../shared/data``; without it the script says so and
@@ -202,6 +205,40 @@ def file_stats(path: Path, split: str | None = None) -> GraphStats:
     return acc
 
 
+def support_section(path: Path) -> dict:
+    """feature_5pt rotation error by inlier count (the clean regime's claim: sub-degree strong edges, wrong weak ones)."""
+    import math
+
+    from prago_cli.geometry.rotations import angle_between
+
+    rows = []
+    for _s, _k, g in iter_posernet_json(path):
+        for e in g.edges:
+            p = e.estimates.get("feature_5pt")
+            if p is not None:
+                rows.append((int(e.support.get("num_inliers", 0)), math.degrees(float(angle_between(p.R, e.ground_truth.R)))))
+    a = np.array(rows, dtype=np.float64).reshape(-1, 2)
+    out = {}
+    for lo, hi in ((0, 15), (15, 30), (30, 60), (60, 10**9)):
+        m = (a[:, 0] >= lo) & (a[:, 0] < hi)
+        e = a[m, 1]
+        out[f"{lo}-{hi if hi < 10**9 else 'inf'}"] = {
+            "num_edges": int(m.sum()), "median_deg": float(np.median(e)) if len(e) else None,
+            "share_above_20": float(np.mean(e > 20)) if len(e) else None,
+            "share_20_70": float(np.mean((e > 20) & (e < 70))) if len(e) else None}
+    m = a[:, 0] >= 30
+    out["at_least_30_inliers_median_deg"] = float(np.median(a[m, 1])) if m.any() else None
+    return out
+
+
+def print_support(name: str, sup: dict) -> None:
+    rows = [[k, str(v["num_edges"]), _f(v["median_deg"]), _f(v["share_above_20"], pct=True), _f(v["share_20_70"], pct=True)]
+            for k, v in sup.items() if isinstance(v, dict)]
+    print(f"\n{name}: feature_5pt rotation error by inlier count; median over edges with >= 30 inliers "
+          f"{_f(sup['at_least_30_inliers_median_deg'])} deg (TUM pairs with SIFT + MAGSAC: 0.4 deg, platform.md 7)")
+    print(_table(rows, ["inliers", "edges", "median (deg)", ">20°", "20-70°"]))
+
+
 # ------------------------------------------------------------------------------------------- boxes
 
 
@@ -305,6 +342,16 @@ def main() -> None:
     av = averaging_section(test, workers=a.workers)
     results["averaging"] = av
     print_averaging(av)
+
+    results["support_paper"] = support_section(test)
+    print_support("paper regime (default)", results["support_paper"])
+    clean = a.workdir / "test_clean.json"
+    run_synth(["graphs", "-o", str(clean), "--split", "test", "--num-graphs", str(a.box_graphs), "--seed", "2",
+               "--regime", "clean", "--workers", str(a.workers), "--overwrite", "-q"])
+    results["support_clean"] = support_section(clean)
+    print_support(f"clean regime ({a.box_graphs} graphs)", results["support_clean"])
+    results["stats_clean"] = file_stats(clean).result()
+    print_stats(results["stats_clean"])
 
     # 4. boxes: real vs synthetic
     if not a.skip_real_boxes:

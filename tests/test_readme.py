@@ -21,8 +21,9 @@ def test_ci_runs_the_readme_test_command():
 def test_readme_run_command_uses_the_shipped_example():
     blocks = _bash_blocks((ROOT / "README.md").read_text())
     run_cmds = [b for b in blocks if "prago run" in b]
-    assert len(run_cmds) == 1
-    cmd = run_cmds[0]
-    assert "pip install torch==2.13.0" in cmd
-    for path in re.findall(r"(examples/\S+)", cmd):
-        assert (ROOT / path).exists(), path
+    fresh = [b for b in run_cmds if "pip install" in b]
+    assert len(fresh) == 1, "the README must hold exactly one fresh-machine run command"
+    assert "pip install torch==2.13.0" in fresh[0]
+    for cmd in run_cmds:  # every example command points at files that ship
+        for path in re.findall(r"(examples/\S+)", cmd):
+            assert (ROOT / path).exists(), path

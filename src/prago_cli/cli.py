@@ -108,7 +108,9 @@ def main() -> None:
 @click.option("--min-box-matches", type=click.IntRange(1), default=3, show_default=True, help="Matched boxes for a pair to be a view-graph edge.")
 @click.option("--attach-min-inliers", type=click.IntRange(0), default=6, show_default=True, help="Cameras that no verified pair reaches are attached through pairs with this many 5-point inliers (rough poses, listed in prago_run.json); 0: leave them out.")
 @click.option("--keypoints", type=click.Choice(["in_boxes", "all"]), default="in_boxes", show_default=True, help="Matches given to the 5-point solver: inside matched boxes (the paper's input) or all.")
-@click.option("--rotation-averaging", type=click.Choice(["irls", "glomap"]), default="irls", show_default=True, help="Rotation averaging: robust L1+IRLS (Geman-McClure) or GLOMAP's averager.")
+@click.option("--rotation-averaging", type=click.Choice(["auto", "prago", "irls", "glomap"]), default="auto", show_default=True, help="Rotation averaging: the PRAGO network (started from IRLS), robust L1+IRLS (Geman-McClure) or GLOMAP's averager; auto: prago whenever the weights load, else irls.")
+@click.option("--refine/--no-refine", "refine", default=None, help="Refine the relative poses with the PRAGO network (default: whenever the weights load).")
+@click.option("--weights", "weights_dir", type=click.Path(path_type=Path), default=None, help="Folder of PRAGO weights (default: $PRAGO_WEIGHTS_DIR, else the installed ones).")
 @click.option("--max-features", type=click.IntRange(100), default=8000, show_default=True, help="SIFT keypoints per image.")
 @click.option("--bundle-adjust", is_flag=True, help="Refine each model with pycolmap's bundle adjustment before writing it.")
 @click.option("--database", type=click.Path(path_type=Path), default=None, help="Also write a COLMAP database (keypoints, matches, two-view geometries) here.")
@@ -121,7 +123,7 @@ def main() -> None:
 @click.option("-v", "--verbose", count=True, help="More detail on stderr (-vv: also COLMAP's own logs).")
 @click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr.")
 def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params, cameras_file, clip_boxes, min_box_matches,
-            attach_min_inliers, keypoints, rotation_averaging, max_features, bundle_adjust, database, output_format, seed, threads, overwrite,
+            attach_min_inliers, keypoints, rotation_averaging, refine, weights_dir, max_features, bundle_adjust, database, output_format, seed, threads, overwrite,
             as_json, plot, verbose, quiet) -> None:
     """Reconstruct IMAGES (a folder) with the objectness boxes in BOXES (prago-boxes/1 or COCO JSON)."""
     try:
@@ -148,6 +150,8 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
             view_graph={"attach_min_inliers": attach_min_inliers},
             two_view={"keypoints": keypoints},
             rotation={"method": rotation_averaging},
+            networks={"refine": "auto" if refine is None else ("on" if refine else "off"),
+                      "weights_dir": str(weights_dir) if weights_dir is not None else None},
             bundle_adjust={"enabled": bundle_adjust},
         )
         summary = _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot)

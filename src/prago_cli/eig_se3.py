@@ -15,7 +15,8 @@ Rigid motions (:func:`eig_se3`): the same with 4x4 blocks ``(j, i) = T_ij``, ``(
 not symmetric: the four eigenvectors of ``D^-1 Z`` with the largest real eigenvalues (real parts) form
 ``U`` (4n x 4); ``X = U U_ref^-1`` makes the reference block the identity, then each block gives
 ``R_i = proj_SO3(B[:3, :3])`` and ``t_i = B[:3, 3] / B[3, 3]``. The reference is the camera whose block of
-``U`` is best conditioned (the first camera unless its block is nearly singular). EIG-SE3 needs relative
+``U`` is best conditioned (the first camera unless its block is nearly singular; a singular block is
+handled with the pseudo-inverse). EIG-SE3 needs relative
 translations with a consistent metric scale: 5-point translations are unit vectors, so callers pass the
 norms (ground truth: an oracle, say so) or use rotations only plus BATA.
 
@@ -115,7 +116,10 @@ def eig_se3(n: int, edges: np.ndarray, rel: list[Rigid3], weights: np.ndarray | 
     cond = np.array([np.linalg.cond(U[k]) for k in range(n)])
     if ref is None:
         ref = 0 if cond[0] < 1e8 else int(np.argmin(cond))
-    X = U @ np.linalg.inv(U[ref])
+    try:
+        X = U @ np.linalg.inv(U[ref])
+    except np.linalg.LinAlgError:  # a degenerate spectrum: the pseudo-inverse still fixes a gauge
+        X = U @ np.linalg.pinv(U[ref])
     out = []
     for B in X:
         s = B[3, 3] if abs(B[3, 3]) > 1e-12 else 1e-12

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import find_objects
 
-from prago_cli.synth.scenes import FURNITURE, PART, REGION, STEP, SURFACE, Scene
+from prago_cli.synth.scenes import PART, Scene
 
 __all__ = ["BoxStyle", "Detections", "FrameView", "MatchStyle", "PoolMatches", "box_iou", "detect", "finalize_pair", "match_pool", "render_frame", "visible_points"]
 
@@ -434,11 +434,11 @@ class MatchStyle:
 def match_pool(dets: list[Detections], style: MatchStyle, rng: np.random.Generator, max_dup: int = 3) -> "PoolMatches":
     """Oracle decisions for every pair of a pool of frames at once (vectorised).
 
-    For each pair ``a < b`` and each entity (or cluster group) detected in both, the oracle projects the
-    first box into the second view (its error relative to its noise-free box carried over) and takes the
-    box of the same entity that the projection overlaps most (among the ``max_dup`` best-scored boxes of
-    that entity in each frame: proposals fire several times on one thing); the pair matches when that IoU
-    reaches ``oracle_iou`` and the match is not lost (``miss_rate``). The number of spurious matches of
+    For each pair ``a < b`` and each entity (or cluster group) detected in both, the oracle projects each
+    box of the first view into the second (its error relative to its noise-free box carried over) and
+    matches it to the box of the same entity that the projection overlaps most, one to one, among the
+    ``max_dup`` best-scored boxes of that entity in each frame (proposals fire several times on one
+    thing); a pair matches when that IoU reaches ``oracle_iou`` and the match is not lost (``miss_rate``). The number of spurious matches of
     unmatched boxes is drawn here too, so that :attr:`PoolMatches.counts` is final; which boxes they join
     and which true matches are re-associated wrongly is decided by :func:`finalize_pair` for the pairs
     that end up in a graph (the counts do not change).
@@ -471,13 +471,11 @@ def match_pool(dets: list[Detections], style: MatchStyle, rng: np.random.Generat
         clean = np.concatenate([d.clean for d in dets])
     else:
         xyxy = clean = np.zeros((0, 4))
-    ok = np.zeros(len(pr), dtype=bool)
-    ga = np.zeros(len(pr), dtype=np.int64)
-    gb = np.zeros(len(pr), dtype=np.int64)
     if len(pr):
-        da_ = idx[a, kk]  # (T, D)
+        da_ = idx[a, kk]  # (T, D) detection indices of the key in frame a (-1: none)
         db_ = idx[b, kk]
-        best = np.full(len(pr), -1.0)
+        T = len(pr)
+        iou = np.full((T, max_dup, max_dup), -1.0)
         for u in range(max_dup):
             for v in range(max_dup):
                 valid = (da_[:, u] >= 0) & (db_[:, v] >= 0)
@@ -489,13 +487,32 @@ def match_pool(dets: list[Detections], style: MatchStyle, rng: np.random.Generat
                 sa = np.maximum(np.c_[ca[:, 2] - ca[:, 0], ca[:, 3] - ca[:, 1]], 1.0)
                 sb = np.c_[cb[:, 2] - cb[:, 0], cb[:, 3] - cb[:, 1]]
                 proj = cb + (xyxy[xa] - ca) / np.tile(sa, 2) * np.tile(sb, 2)  # a's error carried into view b
-                iou = np.where(valid, box_iou(proj, xyxy[xb]), -1.0)
-                better = iou > best
-                best = np.where(better, iou, best)
-                ga = np.where(better, xa, ga)
-                gb = np.where(better, xb, gb)
-        ok = (best >= style.oracle_iou) & (rng.random(len(pr)) >= style.miss_rate)
-    pr, a, b, ga, gb = pr[ok], a[ok], b[ok], ga[ok], gb[ok]
+                iou[:, u, v] = np.where(valid, box_iou(proj, xyxy[xb]), -1.0)
+        # greedy one-to-one among the boxes of one entity: every box pair the oracle finds overlapping matches
+        rows_t, rows_a, rows_b = [], [], []
+        flat = iou.reshape(T, -1)
+        for _round in range(max_dup):
+            best = flat.argmax(1)
+            val = flat[np.arange(T), best]
+            ok = (val >= style.oracle_iou) & (rng.random(T) >= style.miss_rate)
+            u, v = best // max_dup, best % max_dup
+            t_ok = np.flatnonzero(val >= style.oracle_iou)
+            keep = ok[t_ok]
+            rows_t.append(t_ok[keep])
+            rows_a.append(off[a[t_ok[keep]]] + da_[t_ok[keep], u[t_ok[keep]]])
+            rows_b.append(off[b[t_ok[keep]]] + db_[t_ok[keep], v[t_ok[keep]]])
+            # remove the used row and column
+            r3 = flat.reshape(T, max_dup, max_dup)
+            r3[t_ok, u[t_ok], :] = -1.0
+            r3[t_ok, :, v[t_ok]] = -1.0
+            if not (flat >= style.oracle_iou).any():
+                break
+        sel_t = np.concatenate(rows_t)
+        ga = np.concatenate(rows_a).astype(np.int64)
+        gb = np.concatenate(rows_b).astype(np.int64)
+        pr, a, b = pr[sel_t], a[sel_t], b[sel_t]
+    else:
+        ga = gb = np.zeros(0, dtype=np.int64)
     true_count = np.bincount(pr, minlength=len(ia))
     spare = np.maximum(sizes[ia] - true_count, 0)
     spurious = rng.binomial(spare, style.spurious_rate) if len(ia) else np.zeros(0, np.int64)

@@ -1,36 +1,44 @@
 """Sampling 8-camera view graphs with PoserNet-style 5-point inputs from simulated scenes.
 
-One graph (:func:`generate_graph`), all from one seeded generator:
+One graph (:func:`generate_graph`):
 
-1. Draw a family (from ``SynthConfig.families``), a *regime* and every parameter of the measurement
-   process (:func:`sample_params`: domain randomisation per graph), and lay out a scene with its handheld
-   trajectories (:func:`prago_cli.synth.scenes.make_scene`).
-2. Take a pool of frames from 2-3 trajectories, stratified in time (about a second apart or more),
-   render them, detect boxes and match the boxes of every pool pair with the oracle
+1. *Scene level* (shared by ``graphs_per_scene`` consecutive graphs, as 7-Scenes' graphs share scenes and
+   frames; drawn afresh for every scene): a family (from ``SynthConfig.families``), a regime, the camera
+   (focal length 520-600 px, principal point), the layout and texture of a room with 3-4 handheld
+   trajectories (:func:`prago_cli.synth.scenes.make_scene`), the box style and the oracle. A pool of
+   ``pool_frames`` frames, stratified in time along the trajectories (about a second apart or more), is
+   rendered, boxes are detected and the boxes of every pool pair matched by the oracle
    (:mod:`prago_cli.synth.boxes`). A pair is covisible with ``min_box_matches`` (3) matched detections.
-3. Pick ``num_cameras`` (8) frames whose covisibility graph is connected and whose edge count is closest
-   to a per-graph target drawn around ``mean_edges`` (15.5 of 28, the paper's figure): randomised greedy
-   growth with restarts. A new scene is laid out when no pool allows it.
-4. For every covisible pair: keypoints on the texture points seen by both cameras (repeatability,
+2. *Graph level* (every graph): the keypoint process, the 5-point solver settings and an edge-count
+   target drawn around ``mean_edges`` (15.5 of 28, the paper's figure). ``num_cameras`` (8) pool frames
+   are picked whose covisibility graph is connected and whose edge count is closest to the target
+   (randomised greedy growth with restarts, then swaps); every picked camera sees at least
+   ``min_shared_points`` texture points together with another picked one, so that no camera hangs on
+   weak edges alone. A graph whose scene cannot give it such a set lays out scenes of its own.
+3. For every covisible pair: keypoints on the texture points seen by both cameras (repeatability,
    1-1.5 px noise) inside matched box pairs, look-alike points where a box pair joins two members of a
-   cluster (structured mismatches), a share of outliers re-assigned inside the partner box; then OpenCV's
-   5-point solver with RANSAC and ``recoverPose`` on those keypoints (``feature_5pt``) and on the
-   matched box centres (``bb_centre_5pt``). Failures are kept as missing entries with their reason.
+   cluster (structured mismatches), a share of outliers re-assigned inside the partner box (or, less
+   often, into another matched box); then OpenCV's 5-point solver with RANSAC and ``recoverPose`` on those
+   keypoints (``feature_5pt``) and on the matched box centres (``bb_centre_5pt``). Failures are kept as
+   missing entries with their reason; the support of each edge (keypoints, inliers, matched boxes,
+   triangulation angle) goes into ``prago_support``.
 
 Regimes:
 
-* ``paper`` (default): the paper's data (OLN-like boxes, SuperGlue-like keypoints inside boxes, few of
-  them, many outliers, plain RANSAC with a 1-2 px threshold): a few-degree core, a heavy tail and
+* ``paper`` (default): the paper's data (OLN-like boxes mostly, SuperGlue-like keypoints inside boxes,
+  20-45 % outliers, plain RANSAC with a 1-2.5 px threshold): a few-degree core, a heavy tail and
   chirality flips.
-* ``clean``: what prago meets with SIFT and MAGSAC on real images (many keypoints, few random outliers,
-  proposal boxes covering most of the image, :func:`prago_cli.two_view.solve_essential`'s MAGSAC++ with
-  the pipeline's settings): sub-degree errors on well-supported pairs beside weak, wrong edges.
-* ``mixed``: each graph is ``clean`` with probability ``SynthConfig.clean_share``, else ``paper``.
+* ``clean``: what prago meets with SIFT and MAGSAC on real images (denser texture, 0.3-0.8 px noise, few
+  random outliers, mostly proposal boxes, :func:`prago_cli.two_view.solve_essential`'s MAGSAC++ with the
+  pipeline's settings): sub-degree errors on well-supported pairs beside weak, wrong edges.
+* ``mixed``: each scene is ``clean`` with probability ``SynthConfig.clean_share``, else ``paper``.
 
 The 5-point solver of the ``paper`` regime is OpenCV's USAC framework configured as plain RANSAC
-(uniform sampling, inlier-count score, no local optimisation, confidence 0.999, at most 1000 iterations)
-with an explicit random state: ``cv2.RANSAC`` gives the same estimates family but costs about ten times
-more per iteration here (0.2 ms) and draws from OpenCV's global generator.
+(uniform sampling, inlier-count score, no local optimisation, confidence 0.999) with an explicit random
+state and an iteration budget drawn per edge in 40-200 (capped at 1.5 times the number of distinct
+5-point samples). ``cv2.RANSAC`` itself costs about ten times more per iteration here (0.2 ms) and its
+default budget (1000) would put the paper's 21,000 graphs far beyond half an hour on two cores; the
+smaller budget adds failures on hard edges, which is part of the calibrated tail.
 
 Graph ``k`` of a split depends only on ``(seed, split, k)`` and the configuration, never on the number of
 worker processes (:func:`generate_graphs`).
@@ -71,14 +79,14 @@ class SynthConfig:
     min_box_matches: int = 3  # matched detections for a covisible pair (an edge)
     mean_edges: float = 15.5  # target mean edge count (the paper: 15.5 of 28)
     edges_sd: float = 3.5  # spread of the per-graph edge-count target
-    edges_bias: float = 1.0  # targets are drawn around mean_edges - edges_bias: a dense pool cannot go below its
+    edges_bias: float = 1.5  # targets are drawn around mean_edges - edges_bias: a dense pool cannot go below its
     # sparsest valid choice, which lifts the achieved mean above the target's by about this much (measured)
     single_component: bool = True  # reject graphs whose covisibility graph is disconnected
     box_style: str = "auto"  # auto (by regime) | detector | proposal
     clean_share: float = 0.5  # mixed regime: share of clean graphs
     image_size: tuple[int, int] = (640, 480)  # Kinect
     focal_range: tuple[float, float] = (520.0, 600.0)  # focal length, pixels, drawn per graph
-    pool_frames: int = 28  # frames rendered per attempt to choose the cameras from
+    pool_frames: int = 28  # frames rendered per scene to choose the cameras from
     max_attempts: int = 40  # scenes laid out before a graph gives up (then it raises); parameters are redrawn every 5
     min_keypoints: int = 5  # fewer correspondences: the 5-point estimate is recorded as missing
     graphs_per_scene: int = 4  # consecutive graphs sharing one scene and its frames (1: every graph its own scene)
@@ -107,6 +115,7 @@ class KeypointParams:
     structured_share: float = 0.7  # of those, re-assigned to another seen point (rest: anywhere in the box)
     twin_rate: float = 0.7  # chance that a look-alike point of a wrongly matched cluster member is matched
     cross_share: float = 0.2  # of the outliers, re-assigned into another matched box of the second image
+    false_rate: float = 0.0  # appearance matches per box pair (mean): keypoints paired that are not the same 3D point
 
 
 @dataclass(frozen=True)
@@ -117,7 +126,6 @@ class SolverParams:
     threshold_px: float = 1.0  # inlier threshold (Sampson), pixels
     confidence: float = 0.999
     max_iters: tuple[int, int] = (1000, 1000)  # RANSAC iteration budget, drawn per edge in this range
-    focal_scale: float = 1.0  # the solver's focal length over the true one (calibration error)
 
 
 @dataclass(frozen=True)
@@ -189,10 +197,10 @@ def _scene_level(rng: np.random.Generator, cfg: SynthConfig, family: str | None 
 def _graph_level(rng: np.random.Generator, cfg: SynthConfig, regime: str) -> dict:
     """Keypoints, 5-point solver and edge-count target: drawn for every graph."""
     if regime == "paper":
-        kp = KeypointParams(repeatability=_u(rng, 0.6, 0.85), noise_px=_u(rng, 1.0, 1.5), outlier_rate=_u(rng, 0.22, 0.42),
+        kp = KeypointParams(repeatability=_u(rng, 0.6, 0.85), noise_px=_u(rng, 1.0, 1.5), outlier_rate=_u(rng, 0.15, 0.35),
                             outlier_spread=0.15, structured_share=_u(rng, 0.5, 0.9), twin_rate=_u(rng, 0.6, 1.0),
-                            cross_share=_u(rng, 0.1, 0.5))
-        solver = SolverParams("ransac", threshold_px=_u(rng, 1.0, 2.0), confidence=0.999, max_iters=(40, 200))
+                            cross_share=_u(rng, 0.1, 0.5), false_rate=_u(rng, 0.3, 1.5))
+        solver = SolverParams("ransac", threshold_px=_u(rng, 1.0, 2.5), confidence=0.999, max_iters=(40, 200))
     else:
         kp = KeypointParams(repeatability=_u(rng, 0.35, 0.8), noise_px=_u(rng, 0.3, 0.8), outlier_rate=_u(rng, 0.05, 0.3),
                             outlier_spread=0.1, structured_share=_u(rng, 0.2, 0.6), twin_rate=_u(rng, 0.4, 0.9))
@@ -363,7 +371,7 @@ def _correspondences(scene: Scene, fa: _Frame, fb: _Frame, oa, ob, pairs: np.nda
     ba = fa.det.xyxy[pairs[:, 0]]
     bb = fb.det.xyxy[pairs[:, 1]]
     both = np.flatnonzero(seen_a & seen_b)
-    counts = {"twin_keypoints": 0, "outlier_keypoints": 0}
+    counts = {"twin_keypoints": 0, "outlier_keypoints": 0, "false_keypoints": 0}
     if len(both):
         inside = _inside(uv_a[both], ba) & _inside(uv_b[both], bb)  # (Pb, L)
         hit = inside.any(1)
@@ -397,6 +405,20 @@ def _correspondences(scene: Scene, fa: _Frame, fb: _Frame, oa, ob, pairs: np.nda
             xb.append(uv_b[pb_[ok]])
             owner_box.append(np.full(int(ok.sum()), l))
             counts["twin_keypoints"] += int(ok.sum())
+    # appearance matches: SuperGlue also pairs up a few points of the two boxes that are not the same 3D
+    # point (similar texture); in a box pair that shares little, these are all there is
+    if kp.false_rate > 0:
+        in_a = _inside(uv_a, ba) & seen_a[:, None]  # (P, L)
+        in_b = _inside(uv_b, bb) & seen_b[:, None]
+        na, nb = in_a.sum(0), in_b.sum(0)
+        k = np.where((na > 0) & (nb > 0), rng.poisson(kp.false_rate, len(pairs)), 0)
+        for l in np.flatnonzero(k > 0):
+            ia_, ib_ = np.flatnonzero(in_a[:, l]), np.flatnonzero(in_b[:, l])
+            m = int(k[l])
+            xa.append(uv_a[ia_[rng.integers(0, len(ia_), m)]])
+            xb.append(uv_b[ib_[rng.integers(0, len(ib_), m)]])
+            owner_box.append(np.full(m, l))
+            counts["false_keypoints"] = counts.get("false_keypoints", 0) + m
     xa = np.concatenate(xa)
     xb = np.concatenate(xb).copy()
     owner_box = np.concatenate(owner_box)
@@ -449,7 +471,7 @@ def five_point(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, sp: SolverParams, 
     budget = int(max_iters if max_iters is not None else sp.max_iters[1])
     if len(xa) < 5:
         return None, 0, "too_few_points"
-    f = 0.5 * (K[0, 0] + K[1, 1]) * sp.focal_scale
+    f = 0.5 * (K[0, 0] + K[1, 1])
     c = K[:2, 2]
     if sp.method == "magsac":
         cfg = TwoViewConfig(method="magsac", threshold_px=sp.threshold_px, confidence=sp.confidence, max_iters=budget)
