@@ -1,6 +1,7 @@
 """One measured run in a fresh process; prints one JSON line. Used by the benchmark scripts.
 
     _worker.py prago IMAGES BOXES OUT [--bundle-adjust] [--camera-model M --camera-params P | --cameras-file F]
+                     [--no-refine] [--rotation-averaging auto|prago|irls|glomap] [--weights DIR]
     _worker.py glomap IMAGES WORKDIR MODEL PARAMS [--no-ba]
 """
 
@@ -40,6 +41,12 @@ def prago_main(argv: list[str]) -> dict:
     if "--cameras-file" in opts:
         cam["cameras_file"] = Path(opts[opts.index("--cameras-file") + 1])
     cfg = cfg.replace(cameras=cam, bundle_adjust={"enabled": "--bundle-adjust" in opts})
+    if "--no-refine" in opts:
+        cfg = cfg.replace(networks={"refine": "off"})
+    if "--rotation-averaging" in opts:
+        cfg = cfg.replace(rotation={"method": opts[opts.index("--rotation-averaging") + 1]})
+    if "--weights" in opts:
+        cfg = cfg.replace(networks={"weights_dir": opts[opts.index("--weights") + 1]})
     t_imports = time.perf_counter() - T_START
     with RssSampler() as rss:
         def progress(stage: str, done: int, total: int) -> None:
@@ -50,7 +57,7 @@ def prago_main(argv: list[str]) -> dict:
         rss.set_label("write")
         recs = [model_to_reconstruction(m, result.images, result.cameras, result.features) for m in result.models]
         write_models(out, recs, run_summary(result, [out / str(k) for k in range(len(recs))]), overwrite=True)
-    return {"timings": result.timings, "imports_s": t_imports, "peak_rss_mb": rss.peaks,
+    return {"timings": result.timings, "imports_s": t_imports, "peak_rss_mb": rss.peaks, "networks": result.stats.get("networks"),
             "num_registered": sum(len(m.image_ids) for m in result.models)}
 
 

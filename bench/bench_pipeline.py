@@ -2,9 +2,11 @@
 COLMAP's global SfM (GLOMAP, ``pycolmap.global_mapping``) on the same images and known intrinsics.
 
     python bench/bench_pipeline.py [--sets tum_fr3_office strecha_fountain] [--limit N] [--no-glomap]
+                                   [--pipelines prago,prago classical,prago+BA] [--weights DIR]
                                    [--workdir DIR] [--json FILE]
 
-For every subset of ``subsets.json``: ``prago run`` (the initialisation) and ``prago run --bundle-adjust``,
+For every subset of ``subsets.json``: ``prago run`` (the initialisation, with the PRAGO networks when the
+weights load), the classical path (``--no-refine --rotation-averaging irls``) and ``prago run --bundle-adjust``,
 each in a fresh process (wall time, per-stage time and peak memory), and GLOMAP without and with its
 bundle adjustment (measured here, cached in the work folder; ``subsets.json``'s own record is printed
 too). Every output is scored with ``prago eval``'s metrics; the table is the paper's form: median over
@@ -25,7 +27,9 @@ from _common import ROOT, fmt, gt_intrinsics, link_subset, require_shared_data, 
 
 from prago_cli.evaluation import evaluate_model_dir, find_models, load_poses, summarize  # noqa: E402
 
-PIPELINES = ("prago", "prago+BA", "GLOMAP no BA", "GLOMAP")
+PIPELINES = ("prago", "prago classical", "prago+BA", "GLOMAP no BA", "GLOMAP")
+# prago's variants: the default (the PRAGO networks whenever the weights load) and the classical path
+PRAGO_FLAGS = {"prago": [], "prago classical": ["--no-refine", "--rotation-averaging", "irls"], "prago+BA": ["--bundle-adjust"]}
 
 
 def evaluate_output(gt_dir: Path, out: Path, names: list[str]) -> dict:
@@ -39,18 +43,19 @@ def evaluate_output(gt_dir: Path, out: Path, names: list[str]) -> dict:
     return evaluate_model_dir(gt_dir, out, names)
 
 
-def bench_set(dataset: Path, workdir: Path, limit: int | None, glomap: bool) -> dict:
+def bench_set(dataset: Path, workdir: Path, limit: int | None, glomap: bool, pipelines=tuple(PRAGO_FLAGS), weights: Path | None = None) -> dict:
     subsets = json.loads((dataset / "subsets.json").read_text())
     model, params = gt_intrinsics(dataset)
     params_s = ",".join(f"{p:g}" for p in params)
     rows: dict[str, list[dict]] = {p: [] for p in PIPELINES}
-    runs: dict[str, list[dict]] = {"prago": [], "prago+BA": [], "GLOMAP no BA": [], "GLOMAP": []}
+    runs: dict[str, list[dict]] = {p: [] for p in PIPELINES}
     items = sorted(subsets["subsets"].items())[:limit]
     for gid, names in items:
         base = workdir / dataset.name / gid
         images = link_subset(dataset / "images", names, base / "images")
-        for label, extra in (("prago", []), ("prago+BA", ["--bundle-adjust"])):
-            out = base / label.replace("+", "_")
+        for label in pipelines:
+            extra = PRAGO_FLAGS[label] + (["--weights", str(weights)] if weights else [])
+            out = base / label.replace("+", "_").replace(" ", "_")
             r = run_worker(["prago", str(images), str(dataset / "boxes.json"), str(out), "--camera-model", model, "--camera-params", params_s, *extra])
             runs[label].append(r)
             rows[label].append(evaluate_output(dataset / "gt", out, names) if "error" not in r else evaluate_output(dataset / "gt", base / "missing", names))
@@ -100,7 +105,7 @@ def print_tables(name: str, res: dict) -> dict:
                       f"{statistics.median(vals):.3f} | | {below5:.0f} % | | | | | | | | |")
     # prago per-stage timings and memory
     print(f"\n{name}: prago per stage, mean / max over subsets (seconds; peak RSS in MB over the run)\n")
-    for p in ("prago", "prago+BA"):
+    for p in PRAGO_FLAGS:
         runs = [r for r in res["runs"][p] if "timings" in r]
         if not runs:
             continue
@@ -133,11 +138,17 @@ def main() -> None:
     ap.add_argument("--no-glomap", action="store_true", help="skip the GLOMAP runs (its recorded numbers are still shown)")
     ap.add_argument("--workdir", type=Path, default=ROOT / ".bench_cache" / "pipeline")
     ap.add_argument("--json", type=Path, default=None, help="also write all per-subset metrics here")
+    ap.add_argument("--pipelines", default=",".join(PRAGO_FLAGS), help=f"prago variants to run, comma-separated, of {', '.join(PRAGO_FLAGS)}")
+    ap.add_argument("--weights", type=Path, default=None, help="PRAGO weights folder (default: the installed ones)")
     args = ap.parse_args()
     data = require_shared_data(args.data) if args.data else require_shared_data()
     report = {}
     for name in args.sets:
-        res = bench_set(data / name, args.workdir, args.limit, not args.no_glomap)
+        chosen = [p for p in args.pipelines.split(",") if p]
+        unknown = set(chosen) - set(PRAGO_FLAGS)
+        if unknown:
+            ap.error(f"unknown pipelines {sorted(unknown)}")
+        res = bench_set(data / name, args.workdir, args.limit, not args.no_glomap, chosen, args.weights)
         report[name] = {"summary": print_tables(name, res), "runs": res["runs"],
                         "per_subset": {p: [{k: r[k] for k in ("n_images", "n_registered", "rot_mean_deg", "pos_mean_m")} for r in rows]
                                        for p, rows in res["rows"].items()}}

@@ -157,6 +157,7 @@ def reconstruct_component(
     cand = sorted(p for p, g in pairs.items() if g.status == "ok" and p[0] in comp and p[1] in comp)
     ra_edges = sorted(set(cand) | set(graph_edges)) if cfg.rotation.edges == "candidates" else graph_edges
     idx, R_rel, t_rel, w = edge_arrays(component, ra_edges, pairs)
+    network_rotations: dict | None = None
     with timer.stage("rotation_averaging"):
         score = _matches_explained_score(component, matches, normalised, cameras, cfg)
         classical = cfg.rotation if cfg.rotation.method != "prago" else dataclasses.replace(cfg.rotation, method="irls")
@@ -166,7 +167,16 @@ def reconstruct_component(
             from prago_cli.networks.inputs import pair_features
 
             support = np.array([pair_features(pairs[e].num_inliers, pairs[e].num_used, len(pairs[e].box_matches), pairs[e].median_tri_angle_deg) for e in ra_edges])
-            R_abs = rago_rotations(nets["rago"], n, idx, R_rel, support, R_abs, cfg.networks.rago_iterations)
+            iterations = cfg.networks.rago_iterations or int(
+                nets.get("manifest", {}).get("training", {}).get("config", {}).get("rago_iterations", 8))
+            R_net = rago_rotations(nets["rago"], n, idx, R_rel, support, R_abs, iterations)
+            # the network's rotations replace IRLS's only when they explain at least as many putative
+            # matches (the score that already chooses between IRLS's hypotheses): a learned averager
+            # that moves a good solution is caught here
+            s_net, s_irls = score(R_net), score(R_abs)
+            network_rotations = {"used": bool(s_net >= s_irls), "matches_explained_network": s_net, "matches_explained_irls": s_irls}
+            if s_net >= s_irls:
+                R_abs = R_net
     attach = set(attach_edges)
     with timer.stage("translation_averaging"):
         # With the global rotations fixed, re-estimate every pair's translation direction (2-point
@@ -230,6 +240,8 @@ def reconstruct_component(
         "mean_track_length": float(np.mean([len(t) for t in kept])) if kept else 0.0,
         "mean_reprojection_error_px": float(np.mean(errors)) if len(errors) else 0.0,
     }
+    if network_rotations is not None:
+        stats["rotation_network"] = network_rotations
     return ModelResult(
         image_ids=sorted(component), cam_from_world=cam_from_world, points_xyz=xyz, points_rgb=rgb,
         points_error=errors, tracks=kept, edges=list(ra_edges), stats=stats,

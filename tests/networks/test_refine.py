@@ -24,7 +24,7 @@ def test_contract_and_scripting(rng):
     net = RefineNet(hidden=32).eval()
     x = _inputs(rng)
     pose, logits = net(*x)
-    assert pose.shape == (9, 7) and logits.shape == (9, 2)
+    assert pose.shape == (9, 7) and logits.shape == (9, 3)
     torch.testing.assert_close(torch.linalg.vector_norm(pose[:, :4], dim=1), torch.ones(9))
     torch.testing.assert_close(torch.linalg.vector_norm(pose[:, 4:], dim=1), torch.ones(9))
     s_pose, s_logits = torch.jit.script(net)(*x)
@@ -68,3 +68,20 @@ def test_loss_trains_towards_the_ground_truth(rng):
         opt.step()
     assert float(l_ref.detach()) < 0.5 * first  # learns to leave correct poses alone
     assert float(err_in.max()) < 1e-3
+
+
+def test_keep_gate_returns_the_input_pose(rng):
+    """With the keep logit positive, the output is the input pose exactly, whatever the corrections say."""
+    torch.manual_seed(0)
+    net = RefineNet(hidden=32).eval()
+    x = _inputs(rng)
+    with torch.no_grad():
+        last = net.head.net[-1]
+        last.bias[8] = 50.0  # keep
+        last.bias[0:3] = 3.0  # a large rotation correction that would otherwise apply
+        pose, logits = net(*x)
+        assert bool((logits[:, 2] > 0).all())
+        torch.testing.assert_close(pose, x[2])
+        last.bias[8] = -50.0  # refine
+        pose2, _ = net(*x)
+    assert float((pose2 - x[2]).abs().max()) > 0.1

@@ -20,7 +20,7 @@ from prago_cli.types import CameraSpec, ImageBoxes, PairGeometry
 class NetworksConfig:
     refine: str = "auto"  # auto: the refinement network whenever its weights load | on | off (--refine/--no-refine)
     weights_dir: str | None = None  # default: $PRAGO_WEIGHTS_DIR, the packaged weights, the repository's weights/
-    rago_iterations: int = 8  # iterations of the averaging network (--rotation-averaging prago)
+    rago_iterations: int | None = None  # iterations of the averaging network; None: what the weights were trained for
     max_cameras: int = 500  # larger graphs take the classical path
     min_box_matches: int = 1  # pairs need matched boxes to be refined
 
@@ -87,7 +87,8 @@ def refine_pairs(
         out[p] = replace(pairs[p], cam2_from_cam1=Rigid3(R, t))
     logits = logits.numpy()
     return out, {
-        "refined_pairs": len(todo), "twist_flips": int((logits[:, 0] > 0).sum()), "t_sign_flips": int((logits[:, 1] > 0).sum()),
+        "refined_pairs": len(todo), "kept_pairs": int((logits[:, 2] > 0).sum()),
+        "twist_flips": int(((logits[:, 0] > 0) & (logits[:, 2] <= 0)).sum()), "t_sign_flips": int(((logits[:, 1] > 0) & (logits[:, 2] <= 0)).sum()),
         "mean_rotation_change_deg": float(np.mean(changes)), "max_rotation_change_deg": float(np.max(changes)),
     }
 

@@ -3,7 +3,10 @@
 For every graph of the chosen split, the raw ``feature_5pt`` pairs and the pairs refined by the
 refinement network trained alone go through each rotation averager (EIG-SE3 on rotations, robust IRLS,
 GLOMAP's averager, the RAGO-style network trained alone), then BATA on the same pairs' translation
-directions with those rotations; ``prago`` is the jointly trained pair of networks. Errors per graph
+directions with those rotations; ``prago`` is the jointly trained pair of networks. The averaging network
+starts from IRLS and, as in ``prago run``, its rotations are kept only when they explain at least as much
+as IRLS's (here: support-weighted edges within 5 degrees; ``prago run`` counts explained image matches);
+``prago_unguarded`` always takes the network's rotations. Errors per graph
 are ``prago eval``'s: rotation error after the robust global rotation alignment, camera-centre error
 after a positive-scale Sim(3) alignment in ground-truth metres, cameras outside the largest connected
 component count as unregistered (180 degrees, the ground-truth extent). The summary per pipeline has
@@ -24,7 +27,7 @@ from prago_cli.networks.data import irls_start
 from prago_cli.networks.inputs import graph_from_poser
 from prago_cli.view_graph import _components
 
-PIPELINES = ("raw+eig", "raw+irls", "raw+glomap", "raw+rago", "refined+eig", "refined+irls", "refined+glomap", "refined+rago", "prago")
+PIPELINES = ("raw+eig", "raw+irls", "raw+glomap", "raw+rago", "refined+eig", "refined+irls", "refined+glomap", "refined+rago", "prago", "prago_unguarded")
 ERROR_BINS_DEG = np.arange(0.0, 181.0, 10.0)
 
 
@@ -55,8 +58,15 @@ def _average(method: str, n: int, idx: np.ndarray, rel: np.ndarray, w: np.ndarra
     if method == "glomap":
         R = glomap_rotation_averaging(n, idx, rel, w)
         return init if R is None else R
-    if method == "rago":
-        return rago_rotations(rago, n, idx, rel, feat, init, iterations)
+    if method in ("rago", "rago_unguarded"):
+        R = rago_rotations(rago, n, idx, rel, feat, init, iterations)
+        if method == "rago_unguarded":
+            return R
+        # as in prago run: the network's rotations replace IRLS's only when they explain at least as
+        # much (here, with no image matches: the support-weighted edges explained within 5 degrees)
+        from prago_cli.rotation_averaging import consensus_score
+
+        return R if consensus_score(R, idx, rel, w) >= consensus_score(init, idx, rel, w) else init
     raise ValueError(method)
 
 
@@ -108,6 +118,7 @@ def bench_graph(graph, nets: dict, iterations: int = 8) -> dict:
             runs.append((f"{key}+{method}", method, inputs[key], nets.get("rago_separate")))
     if joint is not None and "rago" in nets:
         runs.append(("prago", "rago", joint, nets["rago"]))
+        runs.append(("prago_unguarded", "rago_unguarded", joint, nets["rago"]))
     for name, method, pose, rago in runs:
         rel = quat_to_matrix(pose[sel, :4])
         if len(comp) < 2:
@@ -120,6 +131,14 @@ def bench_graph(graph, nets: dict, iterations: int = 8) -> dict:
     return out
 
 
+def _worker_init() -> None:
+    import pycolmap
+    import torch
+
+    torch.set_num_threads(1)
+    pycolmap.logging.minloglevel = 2
+
+
 def transfer_matrix(raw: list[float], refined: list[float]) -> dict:
     """Counts of edges by (raw error bin, refined error bin), 10-degree bins (the paper's Fig. 3, right)."""
     r = np.clip(np.digitize(raw, ERROR_BINS_DEG) - 1, 0, len(ERROR_BINS_DEG) - 2)
@@ -129,23 +148,54 @@ def transfer_matrix(raw: list[float], refined: list[float]) -> dict:
     return {"bins_deg": ERROR_BINS_DEG.tolist(), "counts": M.tolist(), "rows": "raw error bin", "columns": "refined error bin"}
 
 
-def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
+_WORKER_NETS: dict = {}
+
+
+def _bench_worker(graph) -> dict:
+    return bench_graph(graph, _WORKER_NETS, _WORKER_NETS.get("_iterations", 8))
+
+
+def _graphs(path: Path, split: str, limit: int | None):
     from prago_cli.io.posernet_json import iter_posernet_json
 
+    for count, (_, _, graph) in enumerate(iter_posernet_json(Path(path), splits=[split])):
+        if limit is not None and count >= limit:
+            break
+        yield graph
+
+
+def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = None, progress: Callable[[int, int], None] | None = None,
+              workers: int = 1) -> dict:
+    """All pipelines on the graphs of ``split`` (the first ``limit``); ``workers`` processes share the work
+    (forked, each with the same modules; results are gathered in graph order, so they do not depend on it)."""
     per_pipeline: dict[str, list[dict]] = {}
     edges: dict[str, list[float]] = {}
     count = 0
-    for _, _, graph in iter_posernet_json(Path(path), splits=[split]):
-        res = bench_graph(graph, nets)
-        for p, ev in res["pipelines"].items():
-            per_pipeline.setdefault(p, []).append(ev)
-        for k, e in res["edges"].items():
-            edges.setdefault(k, []).extend(e)
-        count += 1
-        if progress:
-            progress(count, limit or 0)
-        if limit is not None and count >= limit:
-            break
+    # the averaging network runs as many iterations as prago run gives it (the weights' training config)
+    iterations = int(nets.get("manifest", {}).get("training", {}).get("config", {}).get("rago_iterations", 8))
+    if workers > 1:
+        import multiprocessing as mp
+
+        _WORKER_NETS.clear()
+        _WORKER_NETS.update(nets, _iterations=iterations)
+        pool = mp.get_context("fork").Pool(workers, initializer=_worker_init)
+        results = pool.imap(_bench_worker, _graphs(path, split, limit), chunksize=4)
+    else:
+        pool = None
+        results = (bench_graph(g, nets, iterations) for g in _graphs(path, split, limit))
+    try:
+        for res in results:
+            for p, ev in res["pipelines"].items():
+                per_pipeline.setdefault(p, []).append(ev)
+            for k, e in res["edges"].items():
+                edges.setdefault(k, []).extend(e)
+            count += 1
+            if progress:
+                progress(count, limit or 0)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
     summary = {p: summarize(v) for p, v in per_pipeline.items()}
     raw = np.array(edges.get("raw", []))
     out: dict = {"n_graphs": count, "pipelines": {p: summary[p] for p in PIPELINES if p in summary}}

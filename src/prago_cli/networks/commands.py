@@ -55,8 +55,9 @@ def train_cmd(config_path, workdir, output, train_data, val_data, max_minutes, q
 @click.option("--limit", type=click.IntRange(1), default=None, help="Only the first N graphs.")
 @click.option("--weights", "weights_dir", type=click.Path(path_type=Path), default=None, help="Weights folder (default: the installed ones).")
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Edge-error histograms before and after refinement and the transfer matrix (PNG), as the paper's Fig. 3.")
+@click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes (results do not depend on it).")
 @click.option("--json", "as_json", is_flag=True, help="Per pipeline the keys of `prago eval --summary`, plus edges_over_150_deg_pct.")
-def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, as_json) -> None:
+def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, as_json) -> None:
     """The paper's Tables 1 and 3 on PoserNet-format graphs: raw and refined inputs through each averager."""
     try:
         from prago_cli.errors import InputError
@@ -66,7 +67,10 @@ def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, as_json) -> No
         if not Path(graphs).is_file():
             raise InputError("graphs file not found", path=graphs)
         nets = load_modules(weights_dir, names=("refine", "rago", "refine_separate", "rago_separate"))
-        out = run_bench(graphs, nets, split, limit)
+        import pycolmap
+
+        pycolmap.logging.minloglevel = 2
+        out = run_bench(graphs, nets, split, limit, workers=workers)
         if plot:
             from prago_cli.networks.plots import plot_refinement
 

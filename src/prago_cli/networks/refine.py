@@ -15,8 +15,9 @@ Tensor contract (``forward``), all float32 unless noted, N nodes, P pairs, M mat
 * ``det_fwd`` (M, 22), ``det_bwd`` (M, 22): detection-pair features in the forward (i -> j) and backward
   direction, see :data:`DET_FEATURES` (computed in numpy by :mod:`prago_cli.networks.inputs`).
 
-Returns ``(pose (P, 7), flip_logits (P, 2))``: the refined ``[q, t]`` (unit norms by construction) and
-the logits of the two discrete corrections, ``[twist, t_sign]``.
+Returns ``(pose (P, 7), logits (P, 3))``: the refined ``[q, t]`` (unit norms by construction) and the
+logits of the three decisions, ``[twist, t_sign, keep]``: the two discrete corrections, and whether to keep
+the input pose unchanged (``keep > keep_threshold``: the network judges that its refinement would be worse).
 
 Design choices the paper leaves open (documented, see the README's "PRAGO networks"):
 
@@ -32,7 +33,11 @@ Design choices the paper leaves open (documented, see the README's "PRAGO networ
   analysis (its Fig. 3) suggests they should be;
 * the detection features include the geometry of the matched box centres under each of the four
   decompositions of the essential matrix (epipolar residual, depth signs), the cue that tells the
-  right chirality.
+  right chirality;
+* a *keep* gate: the network also classifies whether its refined pose is worse than the input (trained
+  on the detached errors of its own refinement) and then returns the input unchanged. Boxes cannot
+  improve an edge that 5-point on many keypoints already got to a fraction of a degree; regressing a
+  correction anyway only adds noise (measured: median edge error 1.9 -> 2.4 degrees without the gate).
 """
 
 from __future__ import annotations
@@ -72,13 +77,16 @@ class RefineNet(nn.Module):
         super().__init__()
         self.hidden = hidden
         self.max_delta = max_delta  # radians: largest continuous rotation correction
+        # the input pose is kept when the keep logit exceeds this; set after training on the validation
+        # split (:func:`prago_cli.networks.train.calibrate_keep_threshold`) and recorded in the card
+        self.keep_threshold = 0.0
         self.node_enc = MLP([NODE_DIM, hidden, hidden], final_activation=True)
         self.edge_enc = MLP([POSE_DIM + DET_DIM + PAIR_DIM, hidden, hidden], final_activation=True)
         self.gat1 = EdgeGATv2(hidden, heads)
         self.gat2 = EdgeGATv2(hidden, heads)
         self.pair_nodes = MLP([2 * hidden, hidden, hidden], final_activation=True)  # the paper's h_ij
         self.det_ctx = MLP([3 * hidden, hidden, hidden], final_activation=True)
-        self.head = MLP([POSE_DIM + 2 * hidden + PAIR_DIM, hidden, hidden, 8])
+        self.head = MLP([POSE_DIM + 2 * hidden + PAIR_DIM, hidden, hidden, 9])
 
     def forward(
         self,
@@ -92,11 +100,13 @@ class RefineNet(nn.Module):
     ) -> Tuple[torch.Tensor, torch.Tensor]:
         raw = self.head_outputs(node_x, pair_index, pair_pose, pair_feat, det_pair, det_fwd, det_bwd)
         R_in = quat_to_matrix(pair_pose[:, 0:4])
-        flip_logits = raw[:, 6:8]
-        twist = (flip_logits[:, 0] > 0).to(R_in.dtype).view(-1, 1, 1)
-        sign = 1.0 - 2.0 * (flip_logits[:, 1] > 0).to(R_in.dtype).view(-1, 1)
+        logits = raw[:, 6:9]
+        twist = (logits[:, 0] > 0).to(R_in.dtype).view(-1, 1, 1)
+        sign = 1.0 - 2.0 * (logits[:, 1] > 0).to(R_in.dtype).view(-1, 1)
         pose = self.apply_correction(R_in, pair_pose[:, 4:7], twist, sign, raw[:, 0:3], raw[:, 3:6])
-        return pose, flip_logits
+        keep = (logits[:, 2] > self.keep_threshold).to(pose.dtype).view(-1, 1)
+        pose = keep * pair_pose + (1.0 - keep) * pose
+        return pose, logits
 
     def head_outputs(
         self,
@@ -108,7 +118,7 @@ class RefineNet(nn.Module):
         det_fwd: torch.Tensor,
         det_bwd: torch.Tensor,
     ) -> torch.Tensor:
-        """(P, 8): rotation correction (3), translation correction (3), flip logits ``[twist, t_sign]`` (2)."""
+        """(P, 9): rotation correction (3), translation correction (3), logits ``[twist, t_sign, keep]`` (3)."""
         P = pair_index.shape[0]
         R_in = quat_to_matrix(pair_pose[:, 0:4])
         t_in = pair_pose[:, 4:7]
@@ -153,12 +163,15 @@ def refine_loss(
     inputs: List[torch.Tensor],
     gt_pose: torch.Tensor,
     flip_weight: float = 0.5,
+    flip_pos_weight: float = 1.0,
 ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The paper's ``L_ref`` on the refined poses, plus a cross-entropy on the flip logits.
 
     ``L_ref = L_orient + L_tr_dir + 0.5 (L_q|| + L_t||)`` (PoserNet's loss, radians); the norm terms are
     zero here because the outputs have unit norm by construction. The flip labels come from the
-    ground truth: twist when ``R_pi R_in`` is closer to it than ``R_in``, sign when ``-t`` is closer.
+    ground truth: twist when ``R_pi R_in`` is closer to it than ``R_in``, sign when ``-t`` is closer. The
+    keep label: the refined pose as used at inference (without the gate) is further from the ground truth
+    than the input, in rotation plus translation direction.
     The continuous correction is applied to the *labelled* base (teacher forcing), so it learns
     corrections of the right decomposition.
 
@@ -166,8 +179,8 @@ def refine_loss(
         inputs: the seven ``forward`` tensors; gt_pose (P, 7) ground-truth ``[q, t]`` (t any norm).
 
     Returns:
-        (total loss, L_ref, per-pair rotation error (P,) of the refined poses as used at inference,
-        per-pair rotation error of the input poses), the last two in radians, detached.
+        (total loss, L_ref, per-pair rotation error (P,) of the refined poses as used at inference (gate
+        included), per-pair rotation error of the input poses), the last two in radians, detached.
     """
     node_x, pair_index, pair_pose, pair_feat, det_pair, det_fwd, det_bwd = inputs
     raw = model.head_outputs(node_x, pair_index, pair_pose, pair_feat, det_pair, det_fwd, det_bwd)
@@ -185,10 +198,16 @@ def refine_loss(
     l_tr = torch.acos((forced[:, 4:7] * t_gt).sum(-1).clamp(-1 + 1e-7, 1 - 1e-7))
     l_ref = l_orient.mean() + l_tr.mean()
     labels = torch.stack([twist_label, sign_label], dim=1)
-    bce = nn.functional.binary_cross_entropy_with_logits(raw[:, 6:8], labels)
+    pos_weight = torch.full((2,), flip_pos_weight, dtype=raw.dtype)
+    bce = nn.functional.binary_cross_entropy_with_logits(raw[:, 6:8], labels, pos_weight=pos_weight)
     with torch.no_grad():
         twist = (raw[:, 6] > 0).to(R_in.dtype).view(-1, 1, 1)
         sign = 1.0 - 2.0 * (raw[:, 7] > 0).to(R_in.dtype).view(-1, 1)
         inferred = model.apply_correction(R_in, t_in, twist, sign, raw[:, 0:3], raw[:, 3:6])
-        err_out = rotation_angle(quat_to_matrix(inferred[:, 0:4]).transpose(1, 2) @ R_gt)
-    return l_ref + flip_weight * bce, l_ref, err_out, err_in.detach()
+        err_ref = rotation_angle(quat_to_matrix(inferred[:, 0:4]).transpose(1, 2) @ R_gt)
+        tr_ref = torch.acos((inferred[:, 4:7] * t_gt).sum(-1).clamp(-1.0, 1.0))
+        tr_in = torch.acos((t_in * t_gt).sum(-1).clamp(-1.0, 1.0))
+        keep_label = ((err_ref + tr_ref) > (err_in + tr_in)).to(R_in.dtype)
+        err_out = torch.where(raw[:, 8] > 0, err_in, err_ref)
+    bce_keep = nn.functional.binary_cross_entropy_with_logits(raw[:, 8], keep_label)
+    return l_ref + flip_weight * (bce + bce_keep), l_ref, err_out, err_in.detach()

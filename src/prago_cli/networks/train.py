@@ -43,6 +43,8 @@ class TrainConfig:
     alpha: float = 1.0  # weight of L_ref in the joint loss (the paper's main result: a = b = 1)
     beta: float = 1.0  # weight of L_avg
     flip_weight: float = 0.5
+    flip_pos_weight: float = 1.0  # weight of the positive (flip) labels in the flip cross-entropy: flips are rare
+    refine_max_delta: float = 0.5  # radians: largest continuous rotation correction of the refinement network
     grad_clip: float = 10.0
 
     def to_dict(self) -> dict:
@@ -83,8 +85,8 @@ def stage_loss(stage: str, nets: dict, batch: Batch, cfg: TrainConfig, iteration
     loss = torch.zeros(())
     pair_pose = batch.refine[2]
     if stage in ("refine", "joint"):
-        total, l_ref, err_out, err_in = refine_loss(nets["refine"], batch.refine, batch.gt_pose, cfg.flip_weight)
-        metrics.update(l_ref=float(l_ref), edge_err_deg=float(np.degrees(err_out.median())), edge_err_in_deg=float(np.degrees(err_in.median())))
+        total, l_ref, err_out, err_in = refine_loss(nets["refine"], batch.refine, batch.gt_pose, cfg.flip_weight, cfg.flip_pos_weight)
+        metrics.update(l_ref=float(l_ref.detach()), edge_err_deg=float(np.degrees(err_out.median())), edge_err_in_deg=float(np.degrees(err_in.median())))
         loss = loss + (cfg.alpha if stage == "joint" else 1.0) * total
         if stage == "joint":
             pair_pose, _ = nets["refine"](*batch.refine)
@@ -131,7 +133,7 @@ def run_training(
     val = load_samples(val_file, "test", cfg.val_graphs)
     log(f"{len(train)} training graphs, {len(val)} validation graphs ({time.time() - t0:.0f} s)")
     _set_seed(cfg.seed)
-    nets = {"refine": RefineNet(cfg.refine_hidden), "rago": RagoNet(cfg.rago_hidden)}
+    nets = {"refine": RefineNet(cfg.refine_hidden, max_delta=cfg.refine_max_delta), "rago": RagoNet(cfg.rago_hidden)}
     history: dict = {"config": cfg.to_dict(), "stages": {}}
     for stage, epochs in (("refine", cfg.refine_epochs), ("rago", cfg.rago_epochs), ("joint", cfg.joint_epochs)):
         if epochs <= 0:
@@ -200,3 +202,49 @@ def _train_stage(stage, epochs, nets, train, val, cfg, ckpt_dir: Path, log: Log,
     nets["refine"].load_state_dict(best["refine"])
     nets["rago"].load_state_dict(best["rago"])
     return state["history"]
+
+
+def calibrate_keep_threshold(net, samples: list[Sample], max_worsened: float = 0.01) -> dict:
+    """Choose the refinement network's keep threshold on the validation graphs (sets ``net.keep_threshold``).
+
+    The gate's logit ranks the pairs by how likely the refinement is to make them worse; the threshold
+    decides how many are refined. Over a grid from -4 to 2, the one with the lowest mean rotation error
+    of the validation edges wins among those that (a) send at most ``max_worsened`` of the edges under
+    1 degree above 2 degrees and (b) leave the median edge error no worse than the input's; when none
+    does, the threshold is -inf-like (-1e9: every pair keeps its input, the refinement is off).
+    Returns the choice and the grid's numbers (for the card).
+    """
+    import torch
+
+    from prago_cli.networks.layers import quat_to_matrix, rotation_angle
+
+    rows = []
+    with torch.no_grad():
+        for batch in batches(samples, 64, None):
+            raw = net.head_outputs(*batch.refine)
+            pp = batch.refine[2]
+            R_in, t_in = quat_to_matrix(pp[:, 0:4]), pp[:, 4:7]
+            R_gt = quat_to_matrix(batch.gt_pose[:, 0:4])
+            twist = (raw[:, 6] > 0).to(R_in.dtype).view(-1, 1, 1)
+            sign = 1.0 - 2.0 * (raw[:, 7] > 0).to(R_in.dtype).view(-1, 1)
+            ref = net.apply_correction(R_in, t_in, twist, sign, raw[:, 0:3], raw[:, 3:6])
+            e_in = rotation_angle(R_in.transpose(1, 2) @ R_gt)
+            e_ref = rotation_angle(quat_to_matrix(ref[:, 0:4]).transpose(1, 2) @ R_gt)
+            rows.append(torch.stack([e_in, e_ref, raw[:, 8]], dim=1))
+    a = torch.cat(rows).numpy().astype(np.float64)
+    e_in, e_ref, keep = np.degrees(a[:, 0]), np.degrees(a[:, 1]), a[:, 2]
+    good = e_in < 1.0
+    grid = []
+    best = None
+    for th in np.arange(-4.0, 2.01, 0.25):
+        e = np.where(keep > th, e_in, e_ref)
+        row = {"threshold": float(th), "refined_pct": float(100 * np.mean(keep <= th)), "mean_deg": float(e.mean()),
+               "median_deg": float(np.median(e)), "accurate_worsened_pct": float(100 * np.mean(e[good] > 2.0)) if good.any() else 0.0}
+        grid.append(row)
+        ok = row["accurate_worsened_pct"] <= 100 * max_worsened and row["median_deg"] <= float(np.median(e_in)) + 1e-9
+        if ok and (best is None or row["mean_deg"] < best["mean_deg"]):
+            best = row
+    threshold = best["threshold"] if best is not None else -1e9
+    net.keep_threshold = float(threshold)
+    return {"keep_threshold": float(threshold), "chosen": best, "input_mean_deg": float(e_in.mean()),
+            "input_median_deg": float(np.median(e_in)), "grid": grid, "num_edges": int(len(e_in))}

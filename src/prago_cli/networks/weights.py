@@ -30,7 +30,7 @@ CONTRACTS = {
     "refine": {
         "inputs": ["node_x (N, 3) float32", "pair_index (P, 2) int64", "pair_pose (P, 7) float32 [q_wxyz, t]",
                    "pair_feat (P, 5) float32", "det_pair (M,) int64", "det_fwd (M, 22) float32", "det_bwd (M, 22) float32"],
-        "outputs": ["pose (P, 7) float32 [q_wxyz, t] refined cam2_from_cam1", "flip_logits (P, 2) float32 [twist, t_sign]"],
+        "outputs": ["pose (P, 7) float32 [q_wxyz, t] refined cam2_from_cam1", "logits (P, 3) float32 [twist, t_sign, keep]: keep > 0 returns the input pose"],
     },
     "rago": {
         "inputs": ["edge_index (E, 2) int64 directed, both directions", "edge_rot (E, 3, 3) float32 R_ij of cam_j_from_cam_i",

@@ -1,0 +1,152 @@
+"""What the PRAGO networks cost in ``prago run``, and whether a large graph runs through them.
+
+    python bench/bench_networks.py [--repeats 3] [--cameras 200] [--weights DIR] [--json FILE]
+
+1. **The shipped example** (``examples/tum_fr3_office``, 8 images, in the repository): ``prago run`` with
+   the networks (the default) and with the classical path (``--no-refine --rotation-averaging irls``),
+   each ``--repeats`` times in a fresh process. Reported: process wall time, the refinement stage, the
+   rotation-averaging stage and the pipeline total (means), and the difference, which is what the networks
+   add (torch is imported in the background behind feature extraction; its import is in the wall time).
+2. **A large graph**: ``--cameras`` cameras on a circle looking inwards, every camera paired with its 20
+   nearest neighbours, ten matched detections per pair, noisy relative poses; the refinement module
+   and 8 iterations of the averaging module run on it (one thread, as in ``prago run``). Reported: sizes,
+   time, and the rotation error of the averaged rotations against the truth (a sanity check that the
+   outputs are usable, not an accuracy benchmark).
+
+Needs nothing outside the repository (the weights in ``weights/`` or ``--weights``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, run_worker  # noqa: E402
+
+EXAMPLE = ROOT / "examples" / "tum_fr3_office"
+PARAMS = "535.4,539.2,320.1,247.6"
+
+
+def example_runs(repeats: int, weights: Path | None, workdir: Path) -> dict:
+    out = {}
+    extra_w = ["--weights", str(weights)] if weights else []
+    for label, flags in (("networks", []), ("classical", ["--no-refine", "--rotation-averaging", "irls"])):
+        runs = []
+        for k in range(repeats):
+            r = run_worker(["prago", str(EXAMPLE / "images"), str(EXAMPLE / "boxes.json"), str(workdir / f"{label}_{k}"),
+                            "--camera-model", "PINHOLE", "--camera-params", PARAMS, *flags, *extra_w])
+            if "error" in r:
+                raise SystemExit(f"bench: prago run failed ({label}): {r['error']}")
+            runs.append(r)
+        out[label] = {
+            "wall_s": statistics.mean(r["wall_s"] for r in runs),
+            "refinement_s": statistics.mean(r["timings"].get("refinement", 0.0) for r in runs),
+            "rotation_averaging_s": statistics.mean(r["timings"].get("rotation_averaging", 0.0) for r in runs),
+            "pipeline_s": statistics.mean(r["timings"]["total"] for r in runs),
+            "networks": runs[0].get("networks"),
+        }
+    return out
+
+
+def large_graph(n: int, weights: Path | None, seed: int = 0) -> dict:
+    import torch
+
+    from prago_cli.geometry.rotations import angle_between
+    from prago_cli.networks.apply import single_thread
+    from prago_cli.networks.weights import load_modules
+
+    rng = np.random.default_rng(seed)
+    nets = load_modules(weights)
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    centres = np.c_[4 * np.cos(ang), 4 * np.sin(ang), rng.normal(0, 0.2, n)]
+    R = []
+    for c in centres:  # look at the origin
+        z = -c / np.linalg.norm(c)
+        x = np.cross([0.0, 0.0, 1.0], z)
+        x /= np.linalg.norm(x)
+        R.append(np.stack([x, np.cross(z, x), z]))
+    R = np.array(R)  # cam_from_world
+    d = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    pairs = sorted({(min(i, j), max(i, j)) for i in range(n) for j in np.argsort(d[i])[1:21]})
+    P = len(pairs)
+    idx = np.array(pairs)
+
+    def noisy(Rm: np.ndarray, deg: float) -> np.ndarray:
+        w = rng.normal(size=3)
+        w *= np.radians(deg) * abs(rng.normal()) / np.linalg.norm(w)
+        K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+        th = np.linalg.norm(w)
+        E = np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K
+        return E @ Rm
+
+    from prago_cli.geometry.rotations import canonical_quat, matrix_to_quat
+
+    rel = np.array([noisy(R[j] @ R[i].T, 3.0) for i, j in pairs])
+    t = np.array([R[j] @ (centres[i] - centres[j]) for i, j in pairs])
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    pose = np.c_[canonical_quat(matrix_to_quat(rel)), t].astype(np.float32)
+    m_per = 10
+    det_pair = np.repeat(np.arange(P), m_per)
+    f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
+    inputs = (f32(np.c_[np.full(n, 0.85), np.full(n, 0.75), np.ones(n)]), torch.from_numpy(idx.astype(np.int64)), f32(pose),
+              f32(rng.uniform(0.3, 0.9, (P, 5))), torch.from_numpy(det_pair.astype(np.int64)),
+              f32(rng.uniform(-1, 1, (P * m_per, 22))), f32(rng.uniform(-1, 1, (P * m_per, 22))))
+    with torch.no_grad(), single_thread():
+        t0 = time.perf_counter()
+        refined, _ = nets["refine"](*inputs)
+        t_ref = time.perf_counter() - t0
+        ei = torch.from_numpy(np.r_[idx, idx[:, ::-1]].astype(np.int64))
+        er = f32(np.r_[rel, np.swapaxes(rel, 1, 2)])
+        ef = f32(np.r_[inputs[3].numpy(), inputs[3].numpy()])
+        init = np.array([noisy(Rk, 10.0) for Rk in R])
+        t0 = time.perf_counter()
+        nodes, _ = nets["rago"](ei, er, ef, f32(init), 8)
+        t_rago = time.perf_counter() - t0
+    from prago_cli.geometry.rotations import project_to_so3
+
+    Rout = project_to_so3(nodes[-1].numpy().astype(np.float64))
+    # rotation error after aligning the gauge on camera 0 (the averager's frame is arbitrary)
+    align = Rout[0].T @ R[0]
+    err = np.degrees(angle_between(Rout @ align, R))
+    err0 = np.degrees(angle_between(init @ (init[0].T @ R[0]), R))
+    return {"cameras": n, "pairs": P, "detection_pairs": int(P * m_per), "refine_s": t_ref, "rago_8_iterations_s": t_rago,
+            "refined_finite": bool(torch.isfinite(refined).all()), "rotation_error_init_median_deg": float(np.median(err0)),
+            "rotation_error_out_median_deg": float(np.median(err))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cameras", type=int, default=200)
+    ap.add_argument("--weights", type=Path, default=None)
+    ap.add_argument("--workdir", type=Path, default=ROOT / ".bench_cache" / "networks")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    res = {"example": example_runs(a.repeats, a.weights, a.workdir), "large_graph": large_graph(a.cameras, a.weights)}
+    ex = res["example"]
+    print(f"\n## prago run on the shipped example (8 images, mean of {a.repeats} fresh processes)\n")
+    print("| path | process wall (s) | pipeline (s) | refinement (s) | rotation averaging (s) |")
+    print("|---|---|---|---|---|")
+    for k, v in ex.items():
+        print(f"| {k} | {v['wall_s']:.2f} | {v['pipeline_s']:.2f} | {v['refinement_s']:.3f} | {v['rotation_averaging_s']:.3f} |")
+    print(f"\nadded by the networks: {ex['networks']['wall_s'] - ex['classical']['wall_s']:+.2f} s process wall, "
+          f"{ex['networks']['pipeline_s'] - ex['classical']['pipeline_s']:+.2f} s pipeline "
+          f"(networks used: {ex['networks']['networks']})")
+    g = res["large_graph"]
+    print(f"\n## a {g['cameras']}-camera graph through the networks\n")
+    print(f"{g['pairs']} pairs, {g['detection_pairs']} detection pairs: refinement {g['refine_s']:.2f} s, "
+          f"8 averaging iterations {g['rago_8_iterations_s']:.2f} s; outputs finite: {g['refined_finite']}; "
+          f"median rotation error {g['rotation_error_init_median_deg']:.1f}° at the start, {g['rotation_error_out_median_deg']:.1f}° after")
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
