@@ -9,7 +9,7 @@
    add (torch is imported in the background behind feature extraction; its import is in the wall time).
 2. **A large graph**: ``--cameras`` cameras on a circle looking inwards, every camera paired with its 20
    nearest neighbours, ten matched detections per pair, noisy relative poses; the refinement module
-   and 8 iterations of the averaging module run on it (one thread, as in ``prago run``). Reported: sizes,
+   and the averaging module (as many iterations as it was trained for) run on it (one thread, as in ``prago run``). Reported: sizes,
    time, and the rotation error of the averaged rotations against the truth (a sanity check that the
    outputs are usable, not an accuracy benchmark).
 
@@ -107,16 +107,19 @@ def large_graph(n: int, weights: Path | None, seed: int = 0) -> dict:
         ef = f32(np.r_[inputs[3].numpy(), inputs[3].numpy()])
         init = np.array([noisy(Rk, 10.0) for Rk in R])
         t0 = time.perf_counter()
-        nodes, _ = nets["rago"](ei, er, ef, f32(init), 8)
+        iters = int(nets["manifest"].get("training", {}).get("config", {}).get("rago_iterations", 8))
+        nodes, _ = nets["rago"](ei, er, ef, f32(init), iters)
         t_rago = time.perf_counter() - t0
     from prago_cli.geometry.rotations import project_to_so3
 
     Rout = project_to_so3(nodes[-1].numpy().astype(np.float64))
-    # rotation error after aligning the gauge on camera 0 (the averager's frame is arbitrary)
-    align = Rout[0].T @ R[0]
-    err = np.degrees(angle_between(Rout @ align, R))
-    err0 = np.degrees(angle_between(init @ (init[0].T @ R[0]), R))
-    return {"cameras": n, "pairs": P, "detection_pairs": int(P * m_per), "refine_s": t_ref, "rago_8_iterations_s": t_rago,
+    # rotation error after the chordal best global alignment (the averager's frame is arbitrary)
+    def aligned_error(Rs: np.ndarray) -> np.ndarray:
+        G = project_to_so3(np.einsum("kba,kbc->ac", Rs, R)[None])[0]  # argmax sum tr((Rs_k G)^T R_k)
+        return np.degrees(angle_between(Rs @ G, R))
+
+    err, err0 = aligned_error(Rout), aligned_error(init)
+    return {"cameras": n, "pairs": P, "detection_pairs": int(P * m_per), "refine_s": t_ref, "rago_s": t_rago, "rago_iterations": iters,
             "refined_finite": bool(torch.isfinite(refined).all()), "rotation_error_init_median_deg": float(np.median(err0)),
             "rotation_error_out_median_deg": float(np.median(err))}
 
@@ -129,6 +132,7 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=ROOT / ".bench_cache" / "networks")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
+    a.workdir.mkdir(parents=True, exist_ok=True)
     res = {"example": example_runs(a.repeats, a.weights, a.workdir), "large_graph": large_graph(a.cameras, a.weights)}
     ex = res["example"]
     print(f"\n## prago run on the shipped example (8 images, mean of {a.repeats} fresh processes)\n")
@@ -142,7 +146,7 @@ def main() -> None:
     g = res["large_graph"]
     print(f"\n## a {g['cameras']}-camera graph through the networks\n")
     print(f"{g['pairs']} pairs, {g['detection_pairs']} detection pairs: refinement {g['refine_s']:.2f} s, "
-          f"8 averaging iterations {g['rago_8_iterations_s']:.2f} s; outputs finite: {g['refined_finite']}; "
+          f"{g['rago_iterations']} averaging iterations {g['rago_s']:.2f} s; outputs finite: {g['refined_finite']}; "
           f"median rotation error {g['rotation_error_init_median_deg']:.1f}° at the start, {g['rotation_error_out_median_deg']:.1f}° after")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))

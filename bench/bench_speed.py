@@ -67,14 +67,13 @@ def make_thirty(dst: Path) -> tuple[Path, Path, Path]:
     return images, dst / "boxes.json", dst / "cameras.json"
 
 
-def measure(label: str, args: list[str], repeat: int) -> dict:
+def measure(label: str, args: list[str], repeat: int, stages: list[str]) -> dict:
     runs = [run_worker(args) for _ in range(repeat)]
     ok = [r for r in runs if "timings" in r]
     if not ok:
         print(f"| {label} | failed: {runs[0].get('error')} |")
         return {}
     wall = [r["wall_s"] for r in ok]
-    stages = [k for k in ok[0]["timings"] if k != "total"]
     peak = max(max(r["peak_rss_mb"].values()) for r in ok)
     cells = " | ".join(f"{statistics.median([r['timings'].get(s, 0.0) for r in ok]):.2f}" for s in stages)
     print(f"| {label} | {ok[0]['num_registered']} | {statistics.median(wall):.2f} (min {min(wall):.2f}) | "
@@ -91,17 +90,18 @@ def main() -> None:
     extra = ["--bundle-adjust"] if args.bundle_adjust else []
     ex = ROOT / "examples" / "tum_fr3_office"
     print("process wall time and per-stage time in seconds (median of the repeats), peak RSS in MB\n")
-    stages = ["inputs", "features", "matching", "two_view", "view_graph", "rotation_averaging", "translation_averaging", "triangulation"]
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    stages = ["inputs", "features", "matching", "two_view", "view_graph", "refinement", "rotation_averaging", "translation_averaging", "triangulation"]
     if args.bundle_adjust:
         stages.append("bundle_adjustment")
     print("| run | registered | wall | imports | " + " | ".join(stages) + " | peak RSS |")
     print("|" + "---|" * (len(stages) + 5))
     measure("8 images 640x480", ["prago", str(ex / "images"), str(ex / "boxes.json"), str(args.workdir / "out8"),
-                                 "--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6", *extra], args.repeat)
+                                 "--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6", *extra], args.repeat, stages)
     made = make_thirty(args.workdir / "thirty")
     if made:
         images, boxes, cams = made
-        measure("30 images 640x480", ["prago", str(images), str(boxes), str(args.workdir / "out30"), "--cameras-file", str(cams), *extra], args.repeat)
+        measure("30 images 640x480", ["prago", str(images), str(boxes), str(args.workdir / "out30"), "--cameras-file", str(cams), *extra], args.repeat, stages)
 
 
 if __name__ == "__main__":

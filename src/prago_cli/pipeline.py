@@ -105,6 +105,43 @@ def _matches_explained_score(component, matches, normalised, cameras, cfg: RunCo
     return score
 
 
+# a network's answer replaces the classical one only when it explains this much more of the image matches
+# (1 %: a difference of a few matches out of thousands is noise, measured on strecha_fountain subsets)
+NETWORK_MARGIN = 1.01
+
+
+def _check_refined(before, after, matches, features, cameras, cfg: RunConfig):
+    """Keep a refined pose only where its rotation explains clearly more of the pair's putative matches
+    (all of them, not only those in matched boxes: 2-point RANSAC for the translation given the rotation)
+    than the 5-point rotation does (``NETWORK_MARGIN``). The boxes cannot outvote the image evidence.
+    Returns (pairs, number of refined poses rejected)."""
+    out = dict(after)
+    rejected = 0
+    for p, g in after.items():
+        old = before[p]
+        if g is old or old.cam2_from_cam1 is None or g.cam2_from_cam1 is None:
+            continue
+        R_old, R_new = old.cam2_from_cam1.R, g.cam2_from_cam1.R
+        if np.allclose(R_old, R_new, atol=1e-9) and np.allclose(old.cam2_from_cam1.t, g.cam2_from_cam1.t, atol=1e-9):
+            continue
+        m = matches.get(p)
+        if m is None or len(m) < cfg.two_view.min_matches:
+            out[p] = old
+            rejected += 1
+            continue
+        i, j = p
+        x1 = normalise_keypoints(cameras[i], features[i].keypoints[m[:, 0]])
+        x2 = normalise_keypoints(cameras[j], features[j].keypoints[m[:, 1]])
+        focal = 0.5 * (cameras[i].mean_focal + cameras[j].mean_focal)
+        thr = cfg.two_view.threshold_px * 2.0
+        _, inl_old = translation_given_rotation(x1, x2, R_old, focal, thr, seed=cfg.seed + i * 131 + j)
+        _, inl_new = translation_given_rotation(x1, x2, R_new, focal, thr, seed=cfg.seed + i * 131 + j)
+        if not int(inl_new.sum()) > NETWORK_MARGIN * int(inl_old.sum()):
+            out[p] = old
+            rejected += 1
+    return out, rejected
+
+
 def triangulate_model(
     component: list[int],
     cam_from_world: dict[int, Rigid3],
@@ -170,12 +207,13 @@ def reconstruct_component(
             iterations = cfg.networks.rago_iterations or int(
                 nets.get("manifest", {}).get("training", {}).get("config", {}).get("rago_iterations", 8))
             R_net = rago_rotations(nets["rago"], n, idx, R_rel, support, R_abs, iterations)
-            # the network's rotations replace IRLS's only when they explain at least as many putative
-            # matches (the score that already chooses between IRLS's hypotheses): a learned averager
-            # that moves a good solution is caught here
+            # the network's rotations replace IRLS's only when they explain clearly more putative matches
+            # (the score that already chooses between IRLS's hypotheses; NETWORK_MARGIN more): a learned
+            # averager that moves a good solution is caught here, and ties keep the classical answer
             s_net, s_irls = score(R_net), score(R_abs)
-            network_rotations = {"used": bool(s_net >= s_irls), "matches_explained_network": s_net, "matches_explained_irls": s_irls}
-            if s_net >= s_irls:
+            used = s_net > NETWORK_MARGIN * s_irls
+            network_rotations = {"used": bool(used), "matches_explained_network": s_net, "matches_explained_irls": s_irls}
+            if used:
                 R_abs = R_net
     attach = set(attach_edges)
     with timer.stage("translation_averaging"):
@@ -316,7 +354,8 @@ def run(
         with timer.stage("refinement"):
             selected = [p for c in graph.components for p, g in pairs.items()
                         if p[0] in c and p[1] in c and (g.status == "ok" or p in graph.edges)]
-            pairs, report = refine_pairs(nets["refine"], pairs, selected, cameras, boxes)
+            refined, report = refine_pairs(nets["refine"], pairs, selected, cameras, boxes)
+            pairs, report["rejected_by_matches"] = _check_refined(pairs, refined, matches, features, cameras, cfg)
         counts["refinement"] = report
     if not graph.components:
         raise NoReconstructionError(

@@ -79,16 +79,21 @@ def refine_pairs(
     pose = pose.numpy().astype(np.float64)
     out = dict(pairs)
     changes = []
+    logits = logits.numpy()
+    keep_threshold = float(getattr(module, "keep_threshold", 0.0))
     for k, p in enumerate(todo):
+        if logits[k, 2] > keep_threshold:  # the gate keeps the input: keep it exactly (no float32 round trip)
+            changes.append(0.0)
+            continue
         R = quat_to_matrix(pose[k, :4])
         t = pose[k, 4:7] / max(np.linalg.norm(pose[k, 4:7]), 1e-12)
         old = pairs[p].cam2_from_cam1
         changes.append(np.degrees(np.arccos(np.clip((np.trace(old.R.T @ R) - 1) / 2, -1, 1))))
         out[p] = replace(pairs[p], cam2_from_cam1=Rigid3(R, t))
-    logits = logits.numpy()
+    act = logits[:, 2] <= keep_threshold
     return out, {
-        "refined_pairs": len(todo), "kept_pairs": int((logits[:, 2] > 0).sum()),
-        "twist_flips": int(((logits[:, 0] > 0) & (logits[:, 2] <= 0)).sum()), "t_sign_flips": int(((logits[:, 1] > 0) & (logits[:, 2] <= 0)).sum()),
+        "refined_pairs": len(todo), "kept_pairs": int((~act).sum()),
+        "twist_flips": int(((logits[:, 0] > 0) & act).sum()), "t_sign_flips": int(((logits[:, 1] > 0) & act).sum()),
         "mean_rotation_change_deg": float(np.mean(changes)), "max_rotation_change_deg": float(np.max(changes)),
     }
 

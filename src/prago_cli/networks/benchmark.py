@@ -4,8 +4,8 @@ For every graph of the chosen split, the raw ``feature_5pt`` pairs and the pairs
 refinement network trained alone go through each rotation averager (EIG-SE3 on rotations, robust IRLS,
 GLOMAP's averager, the RAGO-style network trained alone), then BATA on the same pairs' translation
 directions with those rotations; ``prago`` is the jointly trained pair of networks. The averaging network
-starts from IRLS and, as in ``prago run``, its rotations are kept only when they explain at least as much
-as IRLS's (here: support-weighted edges within 5 degrees; ``prago run`` counts explained image matches);
+starts from IRLS and, as in ``prago run``, its rotations are kept only when they explain 1 % more than
+IRLS's (here: support-weighted edges within 5 degrees; ``prago run`` counts explained image matches);
 ``prago_unguarded`` always takes the network's rotations. Errors per graph
 are ``prago eval``'s: rotation error after the robust global rotation alignment, camera-centre error
 after a positive-scale Sim(3) alignment in ground-truth metres, cameras outside the largest connected
@@ -66,7 +66,9 @@ def _average(method: str, n: int, idx: np.ndarray, rel: np.ndarray, w: np.ndarra
         # much (here, with no image matches: the support-weighted edges explained within 5 degrees)
         from prago_cli.rotation_averaging import consensus_score
 
-        return R if consensus_score(R, idx, rel, w) >= consensus_score(init, idx, rel, w) else init
+        from prago_cli.pipeline import NETWORK_MARGIN
+
+        return R if consensus_score(R, idx, rel, w) > NETWORK_MARGIN * consensus_score(init, idx, rel, w) else init
     raise ValueError(method)
 
 
