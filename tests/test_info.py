@@ -127,3 +127,23 @@ def test_cli_info_with_weights_and_card(monkeypatch, tmp_path):
     res = CliRunner().invoke(main, ["info", "--card"])
     assert res.exit_code == 0
     assert "checksum mismatch" in res.stdout and "file missing" in res.stdout and "7-Scenes" in res.stdout
+
+
+def test_the_shipped_manifest_format_is_read_and_checked(monkeypatch, tmp_path):
+    """The folder `prago train` exports (prago-weights/1) is what `prago info` must read."""
+    import torch
+
+    from prago_cli.networks.rago import RagoNet
+    from prago_cli.networks.refine import RefineNet
+    from prago_cli.networks.weights import export_modules
+
+    torch.manual_seed(0)
+    folder = tmp_path / "w"
+    export_modules({"refine": RefineNet(hidden=8), "rago": RagoNet(hidden=8)}, folder, {"note": "test"})
+    monkeypatch.setenv("PRAGO_WEIGHTS_DIR", str(folder))
+    w = info.find_weights()
+    assert w["status"] == "ok", w
+    assert {e["name"] for e in w["entries"]} == {"refine", "rago"}
+    f = folder / "prago_rago_v1.pt"
+    f.write_bytes(f.read_bytes()[:-1] + b"x")
+    assert info.find_weights()["status"] == "mismatch"

@@ -105,9 +105,12 @@ def _check_manifest(origin: str, folder: Path, manifest_path: Path) -> dict[str,
 
 
 def _manifest_entries(manifest: Any) -> list[dict[str, Any]]:
-    """Entries of a manifest: a list of objects, ``{"weights"|"networks"|"models": [...]}`` or
-    ``{name: {...}}``; each must have a ``file``."""
-    if isinstance(manifest, dict):
+    """Entries of a manifest: prago's own ``{"format": "prago-weights/1", "modules": {name: {...}}}``, or
+    a list of objects, ``{"weights"|"networks"|"models": [...]}`` or ``{name: {...}}``; each must have a
+    ``file``."""
+    if isinstance(manifest, dict) and isinstance(manifest.get("modules"), dict):  # prago-weights/1 (networks.weights)
+        manifest = [{"name": name, **entry} for name, entry in manifest["modules"].items() if isinstance(entry, dict)]
+    elif isinstance(manifest, dict):
         for key in ("weights", "networks", "models", "entries"):
             if isinstance(manifest.get(key), list):
                 manifest = manifest[key]
