@@ -60,7 +60,7 @@ def large_graph(n: int, weights: Path | None, seed: int = 0) -> dict:
 
     from prago_cli.geometry.rotations import angle_between
     from prago_cli.networks.apply import single_thread
-    from prago_cli.networks.weights import load_modules
+    from prago_cli.networks.weights import load_modules, trained_rago_iterations
 
     rng = np.random.default_rng(seed)
     nets = load_modules(weights)
@@ -107,7 +107,7 @@ def large_graph(n: int, weights: Path | None, seed: int = 0) -> dict:
         ef = f32(np.r_[inputs[3].numpy(), inputs[3].numpy()])
         init = np.array([noisy(Rk, 10.0) for Rk in R])
         t0 = time.perf_counter()
-        iters = int(nets["manifest"].get("training", {}).get("config", {}).get("rago_iterations", 8))
+        iters = trained_rago_iterations(nets)
         nodes, _ = nets["rago"](ei, er, ef, f32(init), iters)
         t_rago = time.perf_counter() - t0
     from prago_cli.geometry.rotations import project_to_so3

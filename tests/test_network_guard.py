@@ -7,7 +7,8 @@ from prago_cli.config import RunConfig
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.geometry.rotations import so3_exp
 from prago_cli.pipeline import _check_refined
-from prago_cli.types import BoxMatches, ImageFeatures, PairGeometry
+from prago_cli.two_view import normalise_keypoints
+from prago_cli.types import BoxMatches, PairGeometry
 from synthetic import look_at, pinhole_camera, project
 
 
@@ -21,13 +22,10 @@ def _two_views(rng):
     uv1 += rng.normal(0, 0.3, uv1.shape)
     uv2 += rng.normal(0, 0.3, uv2.shape)
 
-    def feats(uv):
-        n = len(uv)
-        return ImageFeatures(uv, np.zeros((n, 128), np.float32), np.ones(n, np.float32), np.zeros(n, np.float32), np.zeros((n, 3), np.uint8))
-
     rel = p2 * p1.inverse()
     t = rel.t / np.linalg.norm(rel.t)
-    return cam, [feats(uv1), feats(uv2)], {(0, 1): np.c_[np.arange(400), np.arange(400)]}, Rigid3(rel.R, t)
+    normalised = [normalise_keypoints(cam, uv1), normalise_keypoints(cam, uv2)]
+    return cam, normalised, {(0, 1): np.c_[np.arange(400), np.arange(400)]}, Rigid3(rel.R, t)
 
 
 def _pair(pose):
@@ -35,18 +33,18 @@ def _pair(pose):
 
 
 def test_a_worse_refinement_is_rejected_and_a_better_one_kept(rng):
-    cam, feats, matches, true = _two_views(rng)
+    cam, normalised, matches, true = _two_views(rng)
     wrong = Rigid3(so3_exp(np.radians([0.0, 8.0, 3.0])) @ true.R, true.t)
     cfg = RunConfig()
     # refinement that moves a good pose away: rejected, the original object comes back
     before = {(0, 1): _pair(true)}
-    out, rejected = _check_refined(before, {(0, 1): _pair(wrong)}, matches, feats, [cam, cam], cfg)
+    out, rejected = _check_refined(before, {(0, 1): _pair(wrong)}, matches, normalised, [cam, cam], cfg)
     assert rejected == 1 and out[(0, 1)] is before[(0, 1)]
     # refinement that fixes a wrong pose: kept
     after = {(0, 1): _pair(true)}
-    out, rejected = _check_refined({(0, 1): _pair(wrong)}, after, matches, feats, [cam, cam], cfg)
+    out, rejected = _check_refined({(0, 1): _pair(wrong)}, after, matches, normalised, [cam, cam], cfg)
     assert rejected == 0 and out[(0, 1)] is after[(0, 1)]
     # an unchanged pose is not re-scored
     same = {(0, 1): _pair(true)}
-    out, rejected = _check_refined(same, dict(same), matches, feats, [cam, cam], cfg)
+    out, rejected = _check_refined(same, dict(same), matches, normalised, [cam, cam], cfg)
     assert rejected == 0 and out[(0, 1)] is same[(0, 1)]

@@ -85,35 +85,33 @@ def _components_of(nodes: list[int], edges: list[tuple[int, int]]) -> list[list[
     return list(groups.values())
 
 
+def _pair_matches_explained(i: int, j: int, m: np.ndarray, R_ij: np.ndarray, normalised, cameras, cfg: RunConfig) -> int:
+    """Putative matches ``m`` of pair (i, j) that some translation explains with ``R_ij`` fixed (2-point RANSAC,
+    :func:`translation_given_rotation`, twice the 5-point threshold)."""
+    focal = 0.5 * (cameras[i].mean_focal + cameras[j].mean_focal)
+    _, inl = translation_given_rotation(normalised[i][m[:, 0]], normalised[j][m[:, 1]], R_ij, focal,
+                                        cfg.two_view.threshold_px * 2.0, seed=cfg.seed + i * 131 + j)
+    return int(inl.sum())
+
+
 def _matches_explained_score(component, matches, normalised, cameras, cfg: RunConfig):
     """Score of candidate rotations: putative matches of all pairs of the component that some translation
-    explains once the relative rotation is fixed (2-point RANSAC, :func:`translation_given_rotation`)."""
+    explains once the relative rotation is fixed (:func:`_pair_matches_explained`)."""
     local = {g: k for k, g in enumerate(component)}
     comp = set(component)
     todo = [(p, m) for p, m in sorted(matches.items()) if p[0] in comp and p[1] in comp and len(m) >= cfg.two_view.min_matches]
 
     def score(R_abs: np.ndarray) -> float:
-        total = 0
-        for (i, j), m in todo:
-            R_ij = R_abs[local[j]] @ R_abs[local[i]].T
-            focal = 0.5 * (cameras[i].mean_focal + cameras[j].mean_focal)
-            _, inl = translation_given_rotation(normalised[i][m[:, 0]], normalised[j][m[:, 1]], R_ij, focal,
-                                                cfg.two_view.threshold_px * 2.0, seed=cfg.seed + i * 131 + j)
-            total += int(inl.sum())
-        return float(total)
+        return float(sum(_pair_matches_explained(i, j, m, R_abs[local[j]] @ R_abs[local[i]].T, normalised, cameras, cfg)
+                         for (i, j), m in todo))
 
     return score
 
 
-# a network's answer replaces the classical one only when it explains this much more of the image matches
-# (1 %: a difference of a few matches out of thousands is noise, measured on strecha_fountain subsets)
-NETWORK_MARGIN = 1.01
-
-
-def _check_refined(before, after, matches, features, cameras, cfg: RunConfig):
+def _check_refined(before, after, matches, normalised, cameras, cfg: RunConfig):
     """Keep a refined pose only where its rotation explains clearly more of the pair's putative matches
-    (all of them, not only those in matched boxes: 2-point RANSAC for the translation given the rotation)
-    than the 5-point rotation does (``NETWORK_MARGIN``). The boxes cannot outvote the image evidence.
+    (all of them, not only those in matched boxes: :func:`_pair_matches_explained`) than the 5-point
+    rotation does (``cfg.networks.margin``). The boxes cannot outvote the image evidence.
     Returns (pairs, number of refined poses rejected)."""
     out = dict(after)
     rejected = 0
@@ -125,18 +123,9 @@ def _check_refined(before, after, matches, features, cameras, cfg: RunConfig):
         if np.allclose(R_old, R_new, atol=1e-9) and np.allclose(old.cam2_from_cam1.t, g.cam2_from_cam1.t, atol=1e-9):
             continue
         m = matches.get(p)
-        if m is None or len(m) < cfg.two_view.min_matches:
-            out[p] = old
-            rejected += 1
-            continue
-        i, j = p
-        x1 = normalise_keypoints(cameras[i], features[i].keypoints[m[:, 0]])
-        x2 = normalise_keypoints(cameras[j], features[j].keypoints[m[:, 1]])
-        focal = 0.5 * (cameras[i].mean_focal + cameras[j].mean_focal)
-        thr = cfg.two_view.threshold_px * 2.0
-        _, inl_old = translation_given_rotation(x1, x2, R_old, focal, thr, seed=cfg.seed + i * 131 + j)
-        _, inl_new = translation_given_rotation(x1, x2, R_new, focal, thr, seed=cfg.seed + i * 131 + j)
-        if not int(inl_new.sum()) > NETWORK_MARGIN * int(inl_old.sum()):
+        if (m is None or len(m) < cfg.two_view.min_matches
+                or not _pair_matches_explained(*p, m, R_new, normalised, cameras, cfg)
+                > cfg.networks.margin * _pair_matches_explained(*p, m, R_old, normalised, cameras, cfg)):
             out[p] = old
             rejected += 1
     return out, rejected
@@ -204,14 +193,15 @@ def reconstruct_component(
             from prago_cli.networks.inputs import pair_features
 
             support = np.array([pair_features(pairs[e].num_inliers, pairs[e].num_used, len(pairs[e].box_matches), pairs[e].median_tri_angle_deg) for e in ra_edges])
-            iterations = cfg.networks.rago_iterations or int(
-                nets.get("manifest", {}).get("training", {}).get("config", {}).get("rago_iterations", 8))
+            from prago_cli.networks.weights import trained_rago_iterations
+
+            iterations = cfg.networks.rago_iterations or trained_rago_iterations(nets)
             R_net = rago_rotations(nets["rago"], n, idx, R_rel, support, R_abs, iterations)
             # the network's rotations replace IRLS's only when they explain clearly more putative matches
-            # (the score that already chooses between IRLS's hypotheses; NETWORK_MARGIN more): a learned
+            # (the score that already chooses between IRLS's hypotheses; cfg.networks.margin): a learned
             # averager that moves a good solution is caught here, and ties keep the classical answer
             s_net, s_irls = score(R_net), score(R_abs)
-            used = s_net > NETWORK_MARGIN * s_irls
+            used = s_net > cfg.networks.margin * s_irls
             network_rotations = {"used": bool(used), "matches_explained_network": s_net, "matches_explained_irls": s_irls}
             if used:
                 R_abs = R_net
@@ -345,6 +335,7 @@ def run(
         for k, reason in graph.left_out.items():
             left_out[images[k].name] = reason
     counts = _counts(images, active, features, matches, pairs, graph)
+    normalised = [normalise_keypoints(cameras[k], features[k].keypoints) if k in set(active) else np.zeros((0, 2)) for k in range(len(images))]
     nets, cfg, net_notes = _load_networks(cfg, len(active))
     warnings += net_notes
     counts["networks"] = {"refine": cfg.networks.refine == "on", "rotation_averaging": cfg.rotation.method}
@@ -355,7 +346,7 @@ def run(
             selected = [p for c in graph.components for p, g in pairs.items()
                         if p[0] in c and p[1] in c and (g.status == "ok" or p in graph.edges)]
             refined, report = refine_pairs(nets["refine"], pairs, selected, cameras, boxes)
-            pairs, report["rejected_by_matches"] = _check_refined(pairs, refined, matches, features, cameras, cfg)
+            pairs, report["rejected_by_matches"] = _check_refined(pairs, refined, matches, normalised, cameras, cfg)
         counts["refinement"] = report
     if not graph.components:
         raise NoReconstructionError(
@@ -365,7 +356,6 @@ def run(
             f"{counts['num_candidate_edges']} passed the 5-point check)",
             path=images_dir, stats=counts,
         )
-    normalised = [normalise_keypoints(cameras[k], features[k].keypoints) if k in set(active) else np.zeros((0, 2)) for k in range(len(images))]
     models: list[ModelResult] = []
     for comp in graph.components:
         models.append(reconstruct_component(comp, graph.edges, graph.attach_edges, pairs, matches, cameras, features, normalised, cfg, timer, nets))

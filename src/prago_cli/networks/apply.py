@@ -23,6 +23,10 @@ class NetworksConfig:
     rago_iterations: int | None = None  # iterations of the averaging network; None: what the weights were trained for
     max_cameras: int = 500  # larger graphs take the classical path
     min_box_matches: int = 1  # pairs need matched boxes to be refined
+    # a network's answer (a refined pair, averaged rotations) replaces the classical one only when it explains
+    # this much more of the image matches (1 %: a few matches out of thousands is noise, measured on
+    # strecha_fountain subsets)
+    margin: float = 1.01
 
 
 class single_thread:

@@ -25,6 +25,7 @@ from prago_cli.geometry.rigid import Rigid3
 from prago_cli.geometry.rotations import angle_between, quat_to_matrix
 from prago_cli.networks.data import irls_start
 from prago_cli.networks.inputs import graph_from_poser
+from prago_cli.networks.weights import trained_rago_iterations
 from prago_cli.view_graph import _components
 
 PIPELINES = ("raw+eig", "raw+irls", "raw+glomap", "raw+rago", "refined+eig", "refined+irls", "refined+glomap", "refined+rago", "prago", "prago_unguarded")
@@ -62,13 +63,13 @@ def _average(method: str, n: int, idx: np.ndarray, rel: np.ndarray, w: np.ndarra
         R = rago_rotations(rago, n, idx, rel, feat, init, iterations)
         if method == "rago_unguarded":
             return R
-        # as in prago run: the network's rotations replace IRLS's only when they explain at least as
-        # much (here, with no image matches: the support-weighted edges explained within 5 degrees)
+        # as in prago run: the network's rotations replace IRLS's only when they explain clearly more
+        # (here, with no image matches: the support-weighted edges explained within 5 degrees)
+        from prago_cli.networks.apply import NetworksConfig
         from prago_cli.rotation_averaging import consensus_score
 
-        from prago_cli.pipeline import NETWORK_MARGIN
-
-        return R if consensus_score(R, idx, rel, w) > NETWORK_MARGIN * consensus_score(init, idx, rel, w) else init
+        margin = NetworksConfig().margin
+        return R if consensus_score(R, idx, rel, w) > margin * consensus_score(init, idx, rel, w) else init
     raise ValueError(method)
 
 
@@ -174,7 +175,7 @@ def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = N
     edges: dict[str, list[float]] = {}
     count = 0
     # the averaging network runs as many iterations as prago run gives it (the weights' training config)
-    iterations = int(nets.get("manifest", {}).get("training", {}).get("config", {}).get("rago_iterations", 8))
+    iterations = trained_rago_iterations(nets)
     if workers > 1:
         import multiprocessing as mp
 

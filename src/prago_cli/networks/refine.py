@@ -101,9 +101,7 @@ class RefineNet(nn.Module):
         raw = self.head_outputs(node_x, pair_index, pair_pose, pair_feat, det_pair, det_fwd, det_bwd)
         R_in = quat_to_matrix(pair_pose[:, 0:4])
         logits = raw[:, 6:9]
-        twist = (logits[:, 0] > 0).to(R_in.dtype).view(-1, 1, 1)
-        sign = 1.0 - 2.0 * (logits[:, 1] > 0).to(R_in.dtype).view(-1, 1)
-        pose = self.apply_correction(R_in, pair_pose[:, 4:7], twist, sign, raw[:, 0:3], raw[:, 3:6])
+        pose = self.ungated_pose(raw, R_in, pair_pose[:, 4:7])
         keep = (logits[:, 2] > self.keep_threshold).to(pose.dtype).view(-1, 1)
         pose = keep * pair_pose + (1.0 - keep) * pose
         return pose, logits
@@ -141,6 +139,15 @@ class RefineNet(nn.Module):
         ctx_in = torch.cat([h.index_select(0, fwd_index[:, 0]), h.index_select(0, fwd_index[:, 1]), e[:M]], dim=1)
         z_det = scatter_mean(self.det_ctx(ctx_in), det_pair, P)
         return self.head(torch.cat([pair_pose, z_nodes, z_det, pair_feat], dim=1))
+
+    def ungated_pose(self, raw: torch.Tensor, R_in: torch.Tensor, t_in: torch.Tensor) -> torch.Tensor:
+        """(P, 7) refined ``[q, t]`` with the flips the logits choose, before the keep gate.
+
+        raw (P, 9) from :meth:`head_outputs`, R_in (P, 3, 3), t_in (P, 3).
+        """
+        twist = (raw[:, 6] > 0).to(R_in.dtype).view(-1, 1, 1)
+        sign = 1.0 - 2.0 * (raw[:, 7] > 0).to(R_in.dtype).view(-1, 1)
+        return self.apply_correction(R_in, t_in, twist, sign, raw[:, 0:3], raw[:, 3:6])
 
     def apply_correction(
         self, R_in: torch.Tensor, t_in: torch.Tensor, twist: torch.Tensor, sign: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor
@@ -201,9 +208,7 @@ def refine_loss(
     pos_weight = torch.full((2,), flip_pos_weight, dtype=raw.dtype)
     bce = nn.functional.binary_cross_entropy_with_logits(raw[:, 6:8], labels, pos_weight=pos_weight)
     with torch.no_grad():
-        twist = (raw[:, 6] > 0).to(R_in.dtype).view(-1, 1, 1)
-        sign = 1.0 - 2.0 * (raw[:, 7] > 0).to(R_in.dtype).view(-1, 1)
-        inferred = model.apply_correction(R_in, t_in, twist, sign, raw[:, 0:3], raw[:, 3:6])
+        inferred = model.ungated_pose(raw, R_in, t_in)
         err_ref = rotation_angle(quat_to_matrix(inferred[:, 0:4]).transpose(1, 2) @ R_gt)
         tr_ref = torch.acos((inferred[:, 4:7] * t_gt).sum(-1).clamp(-1.0, 1.0))
         tr_in = torch.acos((t_in * t_gt).sum(-1).clamp(-1.0, 1.0))

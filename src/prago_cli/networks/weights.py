@@ -101,6 +101,11 @@ def load_modules(folder: Path | None = None, names: tuple[str, ...] = ("refine",
     return out
 
 
+def trained_rago_iterations(modules: dict[str, Any], default: int = 8) -> int:
+    """Iterations the averaging network was trained to run at inference (the manifest's training config)."""
+    return int(modules.get("manifest", {}).get("training", {}).get("config", {}).get("rago_iterations", default))
+
+
 def export_modules(nets: dict[str, Any], folder: Path, training: dict[str, Any]) -> dict[str, Any]:
     """Script ``nets`` (refine, rago) into ``folder`` with ``manifest.json``; returns the manifest."""
     import torch
