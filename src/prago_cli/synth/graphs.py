@@ -197,9 +197,13 @@ def _scene_level(rng: np.random.Generator, cfg: SynthConfig, family: str | None 
 def _graph_level(rng: np.random.Generator, cfg: SynthConfig, regime: str) -> dict:
     """Keypoints, 5-point solver and edge-count target: drawn for every graph."""
     if regime == "paper":
-        kp = KeypointParams(repeatability=_u(rng, 0.6, 0.85), noise_px=_u(rng, 1.0, 1.5), outlier_rate=_u(rng, 0.15, 0.35),
+        # repeatability down to 0.45 and up to 2.5 appearance matches per box pair: more edges rest on a
+        # handful of true points among look-alike ones, where the 5-point solution is wrong as a whole and
+        # often near 180 degrees (measured on 1000 test graphs: 3.0 % of edges > 150 deg, 22 % > 30 deg;
+        # with (0.6-0.85, 0.3-1.5, outliers 0.15-0.35) it was 1.8 % and 17.5 %)
+        kp = KeypointParams(repeatability=_u(rng, 0.45, 0.8), noise_px=_u(rng, 1.0, 1.5), outlier_rate=_u(rng, 0.1, 0.3),
                             outlier_spread=0.15, structured_share=_u(rng, 0.5, 0.9), twin_rate=_u(rng, 0.6, 1.0),
-                            cross_share=_u(rng, 0.1, 0.5), false_rate=_u(rng, 0.3, 1.5))
+                            cross_share=_u(rng, 0.1, 0.5), false_rate=_u(rng, 0.5, 2.5))
         solver = SolverParams("ransac", threshold_px=_u(rng, 1.0, 2.5), confidence=0.999, max_iters=(40, 200))
     else:
         kp = KeypointParams(repeatability=_u(rng, 0.35, 0.8), noise_px=_u(rng, 0.3, 0.8), outlier_rate=_u(rng, 0.05, 0.3),
