@@ -255,3 +255,23 @@ def test_database_and_bundle_adjust(tmp_path):
     assert ev["rot_mean_deg"] < 1.0 and ev["n_registered"] == 8
     res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", tmp_path / "other", *INTRINSICS, "--database", db])
     assert res.exit_code == EXIT_OUTPUT_EXISTS  # an existing database is kept too
+
+
+@pytest.mark.parametrize("case", ["corrupt", "missing"])
+def test_bad_weights_exit_6_and_write_nothing(case, tmp_path):
+    """Weights are loaded in the background behind feature extraction; a bad file still fails cleanly."""
+    weights = tmp_path / "weights"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "weights", weights)
+    entry = json.loads((weights / "manifest.json").read_text())["modules"]["refine"]["file"]
+    if case == "corrupt":
+        data = bytearray((weights / entry).read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        (weights / entry).write_bytes(bytes(data))
+    else:
+        (weights / entry).unlink()
+    out = tmp_path / "out"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--weights", weights])
+    assert res.exit_code == 6
+    line = _one_line_error(res)
+    assert entry in line and ("checksum" in line if case == "corrupt" else "missing" in line)
+    assert not out.exists()

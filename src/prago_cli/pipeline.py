@@ -291,10 +291,11 @@ def run(
     timer = _Timer(progress)
     warnings: list[str] = []
     t_start = time.perf_counter()
+    preload = None
     if cfg.networks.refine != "off" or cfg.rotation.method in ("auto", "prago"):
-        # torch takes ~1.4 s to import: do it in the background, behind feature extraction and matching
-        # (OpenCV and numpy release the GIL), so that the networks add little to the run time
-        threading.Thread(target=_import_torch, daemon=True).start()
+        # importing torch (~1.4 s) and loading the scripted modules take longer than the networks run:
+        # do both in the background, behind feature extraction and matching (OpenCV releases the GIL)
+        preload = _Preload(_weights_folder(cfg))
     with timer.stage("inputs"):
         images = list_images(Path(images_dir))
         boxes_by_index, box_warnings = load_boxes(Path(boxes_path), images, cfg.boxes)
@@ -336,7 +337,7 @@ def run(
             left_out[images[k].name] = reason
     counts = _counts(images, active, features, matches, pairs, graph)
     normalised = [normalise_keypoints(cameras[k], features[k].keypoints) if k in set(active) else np.zeros((0, 2)) for k in range(len(images))]
-    nets, cfg, net_notes = _load_networks(cfg, len(active))
+    nets, cfg, net_notes = _load_networks(cfg, len(active), preload)
     warnings += net_notes
     counts["networks"] = {"refine": cfg.networks.refine == "on", "rotation_averaging": cfg.rotation.method}
     if cfg.networks.refine == "on" and nets is not None:
@@ -391,22 +392,56 @@ def _bundle_adjust(models, images, cameras, features, pairs, matches, normalised
     return out, cameras
 
 
-def _import_torch() -> None:
-    try:
-        import torch  # noqa: F401
-    except ImportError:  # pragma: no cover - torch is a dependency
-        pass
+def _weights_folder(cfg: RunConfig) -> Path | None:
+    from prago_cli.networks.weights import default_weights_dir
+
+    return Path(cfg.networks.weights_dir) if cfg.networks.weights_dir else default_weights_dir()
 
 
-def _load_networks(cfg: RunConfig, num_images: int) -> tuple[dict | None, RunConfig, list[str]]:
+class _Preload:
+    """Loads the networks of ``folder`` in a background thread; :meth:`result` waits and returns them.
+
+    A :class:`~prago_cli.errors.WeightsError` raised while loading is raised again by :meth:`result`, so
+    a missing or corrupt file is reported exactly as a load in the foreground would report it.
+    """
+
+    def __init__(self, folder: Path | None):
+        self.folder = folder
+        self._nets: dict | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            import torch  # noqa: F401  (the import is most of the cost)
+
+            if self.folder is not None:
+                from prago_cli.networks.weights import load_modules
+
+                self._nets = load_modules(self.folder)
+        except BaseException as err:  # noqa: BLE001 - handed to the caller of result()
+            self._error = err
+
+    def result(self) -> dict:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        if self._nets is None:
+            from prago_cli.networks.weights import load_modules
+
+            self._nets = load_modules(self.folder)  # raises the foreground error (no weights found)
+        return self._nets
+
+
+def _load_networks(cfg: RunConfig, num_images: int, preload: _Preload | None = None) -> tuple[dict | None, RunConfig, list[str]]:
     """Resolve ``auto`` settings: the networks are the default whenever their weights load.
 
     An explicit request (``--refine``, ``--rotation-averaging prago``) with missing weights, or corrupt
     weights in any case, raises :class:`~prago_cli.errors.WeightsError`; with ``auto`` and no weights
-    installed at all, the classical path runs and a warning says so.
+    installed at all, the classical path runs and a warning says so. ``preload`` holds the modules
+    loaded in the background (for the same folder), if they were.
     """
-    from prago_cli.errors import WeightsError
-
     want_refine = cfg.networks.refine in ("auto", "on")
     want_rago = cfg.rotation.method in ("auto", "prago")
     notes: list[str] = []
@@ -415,18 +450,17 @@ def _load_networks(cfg: RunConfig, num_images: int) -> tuple[dict | None, RunCon
         notes.append(f"{num_images} images is more than the networks take ({cfg.networks.max_cameras}): classical path")
         want_refine = want_rago = False
     if want_refine or want_rago:
-        from prago_cli.networks.weights import default_weights_dir, load_modules
+        from prago_cli.networks.weights import load_modules
 
-        folder = Path(cfg.networks.weights_dir) if cfg.networks.weights_dir else default_weights_dir()
+        folder = _weights_folder(cfg)
         explicit = cfg.networks.refine == "on" or cfg.rotation.method == "prago"
         if folder is None and not explicit:
             notes.append("no network weights installed: classical refinement-free path (prago info shows where weights are looked for)")
             want_refine = want_rago = False
+        elif preload is not None and preload.folder == folder:
+            nets = preload.result()
         else:
-            try:
-                nets = load_modules(folder)
-            except WeightsError:
-                raise
+            nets = load_modules(folder)
     cfg = cfg.replace(
         networks={"refine": "on" if want_refine and nets is not None else "off"},
         rotation={"method": "prago" if want_rago and nets is not None else ("irls" if cfg.rotation.method in ("auto", "prago") else cfg.rotation.method)},
