@@ -59,7 +59,7 @@ def large_graph(n: int, weights: Path | None, seed: int = 0) -> dict:
     import torch
 
     from prago_cli.geometry.rotations import angle_between
-    from prago_cli.networks.apply import single_thread
+    from prago_cli.networks.apply import inference
     from prago_cli.networks.weights import load_modules, trained_rago_iterations
 
     rng = np.random.default_rng(seed)
@@ -98,7 +98,7 @@ def large_graph(n: int, weights: Path | None, seed: int = 0) -> dict:
     inputs = (f32(np.c_[np.full(n, 0.85), np.full(n, 0.75), np.ones(n)]), torch.from_numpy(idx.astype(np.int64)), f32(pose),
               f32(rng.uniform(0.3, 0.9, (P, 5))), torch.from_numpy(det_pair.astype(np.int64)),
               f32(rng.uniform(-1, 1, (P * m_per, 22))), f32(rng.uniform(-1, 1, (P * m_per, 22))))
-    with torch.no_grad(), single_thread():
+    with inference():
         t0 = time.perf_counter()
         refined, _ = nets["refine"](*inputs)
         t_ref = time.perf_counter() - t0

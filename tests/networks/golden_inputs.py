@@ -63,8 +63,12 @@ def rago_inputs() -> tuple:
     return torch.tensor(edge_index, dtype=torch.int64), f32(edge_rot), f32(edge_feat), f32(init), 8
 
 
-def outputs(modules: dict) -> dict[str, np.ndarray]:
-    with torch.no_grad():
+def outputs(modules: dict, optimised: bool = False) -> dict[str, np.ndarray]:
+    """The modules' outputs on the fixed inputs, run as ``prago run`` runs them (plain interpreter) or,
+    with ``optimised``, under TorchScript's profiling executor (the default elsewhere)."""
+    from prago_cli.networks.apply import inference
+
+    with (torch.no_grad() if optimised else inference()):
         pose, flip = modules["refine"](*refine_inputs())
         nodes, edges = modules["rago"](*rago_inputs())
     return {"refine_pose": pose.numpy(), "refine_flip_logits": flip.numpy(), "rago_nodes": nodes.numpy(), "rago_edges": edges.numpy()}

@@ -42,6 +42,16 @@ def test_rago_golden_output(golden):
     np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-4)
 
 
+def test_optimised_execution_agrees_with_the_interpreter(golden):
+    """prago run skips TorchScript's optimising executor; three optimised calls give the same numbers."""
+    got, _ = golden
+    modules = load_modules(WEIGHTS)
+    for _ in range(3):  # the profiling executor optimises after its first calls
+        opt = outputs(modules, optimised=True)
+    for k in got:
+        np.testing.assert_allclose(opt[k], got[k], rtol=1e-4, atol=1e-4)
+
+
 def test_golden_inputs_follow_the_contract():
     x = refine_inputs()
     assert x[0].shape == (8, 3) and x[2].shape[1] == 7 and x[5].shape[1] == 22

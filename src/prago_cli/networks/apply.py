@@ -29,20 +29,30 @@ class NetworksConfig:
     margin: float = 1.01
 
 
-class single_thread:
-    """Run torch on one thread inside the block (the graphs are tiny: extra threads only cost overhead,
-    measured 0.04 s against 0.2-0.5 s for 8 RAGO iterations on an 8-camera graph); restores the count."""
+class inference:
+    """The block that runs a scripted module in ``prago run``: no autograd, one thread, no JIT optimisation.
+
+    The graphs are tiny: extra threads only cost overhead (measured 0.04 s against 0.2-0.5 s for 8 RAGO
+    iterations on an 8-camera graph), and TorchScript's profiling executor spends its first calls
+    recording and optimising (measured 123 ms for the first refinement call against 7 ms in the plain
+    interpreter), which a run that calls each module once never earns back. Restores both settings.
+    """
 
     def __enter__(self):
         import torch
 
         self.before = torch.get_num_threads()
         torch.set_num_threads(1)
+        self._stack = [torch.no_grad(), torch.jit.optimized_execution(False)]
+        for c in self._stack:
+            c.__enter__()
         return self
 
     def __exit__(self, *exc):
         import torch
 
+        for c in reversed(self._stack):
+            c.__exit__(*exc)
         torch.set_num_threads(self.before)
 
 
@@ -78,7 +88,7 @@ def refine_pairs(
         [pairs[p].box_matches.pairs for p in todo],
         [(pairs[p].num_inliers, pairs[p].num_used, len(pairs[p].box_matches), pairs[p].median_tri_angle_deg) for p in todo],
     )
-    with torch.no_grad(), single_thread():
+    with inference():
         pose, logits = module(*graph.refine_tensors())
     pose = pose.numpy().astype(np.float64)
     out = dict(pairs)
@@ -114,7 +124,7 @@ def rago_rotations(
     R = torch.from_numpy(np.concatenate([rel, np.swapaxes(rel, 1, 2)]).astype(np.float32))
     feat = torch.from_numpy(np.concatenate([support, support]).astype(np.float32))
     assert ei.shape[0] == 2 * E
-    with torch.no_grad(), single_thread():
+    with inference():
         nodes, _ = module(ei, R, feat, torch.from_numpy(init.astype(np.float32)), int(iterations))
     from prago_cli.geometry.rotations import project_to_so3
 

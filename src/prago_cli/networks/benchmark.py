@@ -39,9 +39,9 @@ def _poses(pair_pose: np.ndarray) -> list[Rigid3]:
 def _run_net(module, graph_inputs) -> np.ndarray:
     import torch
 
-    from prago_cli.networks.apply import single_thread
+    from prago_cli.networks.apply import inference
 
-    with torch.no_grad(), single_thread():
+    with inference():
         pose, _ = module(*graph_inputs)
     return pose.numpy().astype(np.float64)
 
