@@ -199,9 +199,10 @@ def _graph_level(rng: np.random.Generator, cfg: SynthConfig, regime: str) -> dic
     if regime == "paper":
         # repeatability down to 0.45 and up to 2.5 appearance matches per box pair: more edges rest on a
         # handful of true points among look-alike ones, where the 5-point solution is wrong as a whole and
-        # often near 180 degrees (measured on 1000 test graphs: 3.0 % of edges > 150 deg, 22 % > 30 deg;
-        # with (0.6-0.85, 0.3-1.5, outliers 0.15-0.35) it was 1.8 % and 17.5 %)
-        kp = KeypointParams(repeatability=_u(rng, 0.45, 0.8), noise_px=_u(rng, 1.0, 1.5), outlier_rate=_u(rng, 0.1, 0.3),
+        # often near 180 degrees (measured on 1000 test graphs, bench/bench_synth.py: 2.9 % of edges > 150
+        # deg, 21 % > 30 deg, IRLS + BATA 6.9 deg; with (0.6-0.85, 0.3-1.5, outliers 0.15-0.35) it was 1.8 %,
+        # 17.5 % and 5.9 deg; with repeatability 0.45-0.8, 3.0 %, 22 % and 8.0 deg, above the paper's range)
+        kp = KeypointParams(repeatability=_u(rng, 0.45, 0.85), noise_px=_u(rng, 1.0, 1.5), outlier_rate=_u(rng, 0.1, 0.3),
                             outlier_spread=0.15, structured_share=_u(rng, 0.5, 0.9), twin_rate=_u(rng, 0.6, 1.0),
                             cross_share=_u(rng, 0.1, 0.5), false_rate=_u(rng, 0.5, 2.5))
         solver = SolverParams("ransac", threshold_px=_u(rng, 1.0, 2.5), confidence=0.999, max_iters=(40, 200))
