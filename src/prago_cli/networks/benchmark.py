@@ -37,8 +37,6 @@ def _poses(pair_pose: np.ndarray) -> list[Rigid3]:
 
 
 def _run_net(module, graph_inputs) -> np.ndarray:
-    import torch
-
     from prago_cli.networks.apply import inference
 
     with inference():
