@@ -414,12 +414,9 @@ class _Preload:
 
     def _run(self) -> None:
         try:
-            import torch  # noqa: F401  (the import is most of the cost)
+            from prago_cli.networks.weights import load_modules  # imports torch: most of the cost
 
-            if self.folder is not None:
-                from prago_cli.networks.weights import load_modules
-
-                self._nets = load_modules(self.folder)
+            self._nets = load_modules(self.folder)  # folder None: raises "no network weights found"
         except BaseException as err:  # noqa: BLE001 - handed to the caller of result()
             self._error = err
 
@@ -427,10 +424,6 @@ class _Preload:
         self._thread.join()
         if self._error is not None:
             raise self._error
-        if self._nets is None:
-            from prago_cli.networks.weights import load_modules
-
-            self._nets = load_modules(self.folder)  # raises the foreground error (no weights found)
         return self._nets
 
 

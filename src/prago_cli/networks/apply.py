@@ -6,6 +6,8 @@ classical path to the caller when a graph is outside what the networks take.
 
 from __future__ import annotations
 
+import contextlib
+
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -43,16 +45,15 @@ class inference:
 
         self.before = torch.get_num_threads()
         torch.set_num_threads(1)
-        self._stack = [torch.no_grad(), torch.jit.optimized_execution(False)]
-        for c in self._stack:
-            c.__enter__()
+        self._stack = contextlib.ExitStack()
+        self._stack.enter_context(torch.no_grad())
+        self._stack.enter_context(torch.jit.optimized_execution(False))
         return self
 
     def __exit__(self, *exc):
         import torch
 
-        for c in reversed(self._stack):
-            c.__exit__(*exc)
+        self._stack.close()
         torch.set_num_threads(self.before)
 
 
