@@ -29,6 +29,10 @@ from prago_cli.networks.weights import trained_rago_iterations
 from prago_cli.view_graph import _components
 
 PIPELINES = ("raw+eig", "raw+irls", "raw+glomap", "raw+rago", "refined+eig", "refined+irls", "refined+glomap", "refined+rago", "prago", "prago_unguarded")
+# ground-truth bounds of what an edge refinement could give (``oracles=True``), each through IRLS + BATA:
+# the raw edges above 150 / 30 degrees replaced by their true pose (a perfect refiner of those edges), or
+# left in but weighted 1e-6 (a perfect edge classifier: the edge still holds a camera no other edge reaches)
+ORACLE_PIPELINES = ("oracle_fix150+irls", "oracle_fix30+irls", "oracle_drop30+irls")
 ERROR_BINS_DEG = np.arange(0.0, 181.0, 10.0)
 
 
@@ -78,8 +82,9 @@ def _irls(n, idx, rel, w):
     return irls_start(n, idx, pose, w)
 
 
-def bench_graph(graph, nets: dict, iterations: int = 8) -> dict:
-    """Per-pipeline errors (``evaluate`` dicts) and per-edge rotation errors for one PoserGraph."""
+def bench_graph(graph, nets: dict, iterations: int = 8, oracles: bool = False) -> dict:
+    """Per-pipeline errors (``evaluate`` dicts) and per-edge rotation errors for one PoserGraph
+    (with ``oracles``, also the :data:`ORACLE_PIPELINES`)."""
     from prago_cli.translation_averaging import average_translations, edge_directions
 
     g, gt_pose, used = graph_from_poser(graph, "feature_5pt")
@@ -88,7 +93,7 @@ def bench_graph(graph, nets: dict, iterations: int = 8) -> dict:
     gt = {str(k): p for k, p in enumerate(graph.cam_from_world())}
     out: dict = {"pipelines": {}, "edges": {}}
     if len(g.pair_index) == 0:
-        for p in PIPELINES:
+        for p in PIPELINES + (ORACLE_PIPELINES if oracles else ()):
             out["pipelines"][p] = evaluate(gt, {}, names)
         return out
     tensors = g.refine_tensors()
@@ -107,26 +112,36 @@ def bench_graph(graph, nets: dict, iterations: int = 8) -> dict:
     w = np.expm1(g.pair_feat[sel, 0].astype(np.float64) * 5.0) + 1.0
     feat = g.pair_feat[sel]
 
-    def positions(R: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    def positions(R: np.ndarray, pose: np.ndarray, w_run: np.ndarray) -> np.ndarray:
         v = edge_directions(R, idx, pose[sel, 4:7])
-        return average_translations(len(comp), idx, v, w)
+        return average_translations(len(comp), idx, v, w_run)
 
-    runs: list[tuple[str, str, np.ndarray, object]] = []
+    runs: list[tuple[str, str, np.ndarray, object, np.ndarray]] = []
     for key in inputs:
         for method in ("eig", "irls", "glomap", "rago"):
             if method == "rago" and "rago_separate" not in nets:
                 continue
-            runs.append((f"{key}+{method}", method, inputs[key], nets.get("rago_separate")))
+            runs.append((f"{key}+{method}", method, inputs[key], nets.get("rago_separate"), w))
     if joint is not None and "rago" in nets:
-        runs.append(("prago", "rago", joint, nets["rago"]))
-        runs.append(("prago_unguarded", "rago_unguarded", joint, nets["rago"]))
-    for name, method, pose, rago in runs:
+        runs.append(("prago", "rago", joint, nets["rago"], w))
+        runs.append(("prago_unguarded", "rago_unguarded", joint, nets["rago"], w))
+    if oracles:
+        raw_err = np.array(out["edges"]["raw"])
+        for thr in (150, 30):
+            fixed = inputs["raw"].copy()
+            fixed[raw_err > thr] = gt_pose[raw_err > thr]
+            runs.append((f"oracle_fix{thr}+irls", "irls", fixed, None, w))
+        runs.append(("oracle_drop30+irls", "irls", inputs["raw"], None, np.where(raw_err[sel] > 30, 1e-6, w)))
+        # does some camera of the component hang on edges above 30 degrees only?
+        good = [tuple(map(int, e)) for e, err in zip(idx, raw_err[sel]) if err <= 30]
+        out["needs_bad_edge"] = len(_components(len(comp), good)) > 1
+    for name, method, pose, rago, w_run in runs:
         rel = quat_to_matrix(pose[sel, :4])
         if len(comp) < 2:
             out["pipelines"][name] = evaluate(gt, {}, names)
             continue
-        R = _average(method, len(comp), idx, rel, w, feat, rago, iterations)
-        C = positions(R, pose)
+        R = _average(method, len(comp), idx, rel, w_run, feat, rago, iterations)
+        C = positions(R, pose, w_run)
         pred = {str(c): Rigid3(R[k], -R[k] @ C[k]) for c, k in local.items()}
         out["pipelines"][name] = evaluate(gt, pred, names)
     return out
@@ -153,7 +168,7 @@ _WORKER_NETS: dict = {}
 
 
 def _bench_worker(graph) -> dict:
-    return bench_graph(graph, _WORKER_NETS, _WORKER_NETS.get("_iterations", 8))
+    return bench_graph(graph, _WORKER_NETS, _WORKER_NETS.get("_iterations", 8), _WORKER_NETS.get("_oracles", False))
 
 
 def _graphs(path: Path, split: str, limit: int | None):
@@ -166,9 +181,10 @@ def _graphs(path: Path, split: str, limit: int | None):
 
 
 def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = None, progress: Callable[[int, int], None] | None = None,
-              workers: int = 1) -> dict:
+              workers: int = 1, oracles: bool = False) -> dict:
     """All pipelines on the graphs of ``split`` (the first ``limit``); ``workers`` processes share the work
-    (forked, each with the same modules; results are gathered in graph order, so they do not depend on it)."""
+    (forked, each with the same modules; results are gathered in graph order, so they do not depend on it).
+    ``oracles`` adds the ground-truth bounds :data:`ORACLE_PIPELINES`."""
     per_pipeline: dict[str, list[dict]] = {}
     edges: dict[str, list[float]] = {}
     count = 0
@@ -178,14 +194,17 @@ def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = N
         import multiprocessing as mp
 
         _WORKER_NETS.clear()
-        _WORKER_NETS.update(nets, _iterations=iterations)
+        _WORKER_NETS.update(nets, _iterations=iterations, _oracles=oracles)
         pool = mp.get_context("fork").Pool(workers, initializer=_worker_init)
         results = pool.imap(_bench_worker, _graphs(path, split, limit), chunksize=4)
     else:
         pool = None
-        results = (bench_graph(g, nets, iterations) for g in _graphs(path, split, limit))
+        results = (bench_graph(g, nets, iterations, oracles) for g in _graphs(path, split, limit))
+    needs_bad_edge: list[bool] = []
     try:
         for res in results:
+            if "needs_bad_edge" in res:
+                needs_bad_edge.append(res["needs_bad_edge"])
             for p, ev in res["pipelines"].items():
                 per_pipeline.setdefault(p, []).append(ev)
             for k, e in res["edges"].items():
@@ -199,7 +218,9 @@ def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = N
             pool.join()
     summary = {p: summarize(v) for p, v in per_pipeline.items()}
     raw = np.array(edges.get("raw", []))
-    out: dict = {"n_graphs": count, "pipelines": {p: summary[p] for p in PIPELINES if p in summary}}
+    out: dict = {"n_graphs": count, "pipelines": {p: summary[p] for p in PIPELINES + ORACLE_PIPELINES if p in summary}}
+    if needs_bad_edge:
+        out["oracle_graphs_needing_an_edge_over_30_deg_pct"] = float(100 * np.mean(needs_bad_edge))
     ref_key = "prago" if "prago" in edges else "refined"
     if ref_key in edges and len(raw):
         ref = np.array(edges[ref_key])

@@ -56,8 +56,10 @@ def train_cmd(config_path, workdir, output, train_data, val_data, max_minutes, q
 @click.option("--weights", "weights_dir", type=click.Path(path_type=Path), default=None, help="Weights folder (default: the installed ones).")
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Edge-error histograms before and after refinement and the transfer matrix (PNG), as the paper's Fig. 3.")
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes (results do not depend on it).")
+@click.option("--oracle", is_flag=True, help="Also the ground-truth bounds of refinement: raw edges above 150 or 30 degrees set to their true pose, "
+              "or those above 30 degrees weighted 1e-6, each through IRLS + BATA.")
 @click.option("--json", "as_json", is_flag=True, help="Per pipeline the keys of `prago eval --summary`, plus edges_over_150_deg_pct.")
-def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, as_json) -> None:
+def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, oracle, as_json) -> None:
     """The paper's Tables 1 and 3 on PoserNet-format graphs: raw and refined inputs through each averager."""
     try:
         from prago_cli.errors import InputError
@@ -70,7 +72,7 @@ def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, as_js
         import pycolmap
 
         pycolmap.logging.minloglevel = 2
-        out = run_bench(graphs, nets, split, limit, workers=workers)
+        out = run_bench(graphs, nets, split, limit, workers=workers, oracles=oracle)
         if plot:
             from prago_cli.networks.plots import plot_refinement
 
@@ -102,3 +104,5 @@ def _render(out: dict) -> None:
         w = out["accurate_edges_worsened_pct"]
         console.print(f"edges above 150°: raw {e['raw']:.2f} %, refined {e['refined']:.2f} %; "
                       f"edges under 1° that end above 2°: {w['value']:.2f} % of {w['num_accurate_edges']}")
+    if "oracle_graphs_needing_an_edge_over_30_deg_pct" in out:
+        console.print(f"graphs with a camera that only edges above 30° reach: {out['oracle_graphs_needing_an_edge_over_30_deg_pct']:.1f} %")

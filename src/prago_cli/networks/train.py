@@ -179,7 +179,7 @@ def _train_stage(stage, epochs, nets, train, val, cfg, ckpt_dir: Path, log: Log,
             loss.backward()
             torch.nn.utils.clip_grad_value_(params, cfg.grad_clip)
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))  # float() of a grad-tracking tensor warns
         nets["refine"].eval()
         nets["rago"].eval()
         v = evaluate(stage, nets, val, cfg)
