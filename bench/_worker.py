@@ -19,6 +19,13 @@ T_START = time.perf_counter()
 
 
 def prago_main(argv: list[str]) -> dict:
+    opts = argv[3:]
+    from prago_cli.networks.worker import start_loading
+
+    # as `prago run` does: the networks start loading before the pipeline's imports
+    loader = start_loading("off" if "--no-refine" in opts else "auto",
+                           opts[opts.index("--rotation-averaging") + 1] if "--rotation-averaging" in opts else "auto",
+                           opts[opts.index("--weights") + 1] if "--weights" in opts else None)
     import dataclasses
 
     import pycolmap
@@ -31,7 +38,6 @@ def prago_main(argv: list[str]) -> dict:
 
     pycolmap.logging.minloglevel = 2
     images, boxes, out = Path(argv[0]), Path(argv[1]), Path(argv[2])
-    opts = argv[3:]
     cfg = RunConfig()
     cam = {}
     if "--camera-model" in opts:
@@ -53,7 +59,7 @@ def prago_main(argv: list[str]) -> dict:
             if done == 0 and total == 0:
                 rss.set_label(stage)
 
-        result = run(images, boxes, cfg, progress=progress)
+        result = run(images, boxes, cfg, progress=progress, preload=loader)
         rss.set_label("write")
         recs = [model_to_reconstruction(m, result.images, result.cameras, result.features) for m in result.models]
         write_models(out, recs, run_summary(result, [out / str(k) for k in range(len(recs))]), overwrite=True)

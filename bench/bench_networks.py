@@ -1,12 +1,13 @@
 """What the PRAGO networks cost in ``prago run``, and whether a large graph runs through them.
 
-    python bench/bench_networks.py [--repeats 3] [--cameras 200] [--weights DIR] [--json FILE]
+    python bench/bench_networks.py [--repeats 8] [--cameras 200] [--weights DIR] [--json FILE]
 
 1. **The shipped example** (``examples/tum_fr3_office``, 8 images, in the repository): ``prago run`` with
    the networks (the default) and with the classical path (``--no-refine --rotation-averaging irls``),
-   each ``--repeats`` times in a fresh process. Reported: process wall time, the refinement stage, the
-   rotation-averaging stage and the pipeline total (means), and the difference, which is what the networks
-   add (torch is imported in the background behind feature extraction; its import is in the wall time).
+   each ``--repeats`` times in a fresh process, the two alternating. Reported: process wall time (mean and
+   median), the refinement stage, the rotation-averaging stage and the pipeline total (means), and the
+   differences, which are what the networks add (torch is imported by a worker process that starts before
+   the pipeline's imports; what it costs the run shows in the wall time).
 2. **A large graph**: ``--cameras`` cameras on a circle looking inwards, every camera paired with its 20
    nearest neighbours, ten matched detections per pair, noisy relative poses; the refinement module
    and the averaging module (as many iterations as it was trained for) run on it (one thread, as in ``prago run``). Reported: sizes,
@@ -37,16 +38,19 @@ PARAMS = "535.4,539.2,320.1,247.6"
 def example_runs(repeats: int, weights: Path | None, workdir: Path) -> dict:
     out = {}
     extra_w = ["--weights", str(weights)] if weights else []
-    for label, flags in (("networks", []), ("classical", ["--no-refine", "--rotation-averaging", "irls"])):
-        runs = []
-        for k in range(repeats):
+    paths = (("networks", []), ("classical", ["--no-refine", "--rotation-averaging", "irls"]))
+    runs_of: dict[str, list[dict]] = {label: [] for label, _ in paths}
+    for k in range(repeats):  # the two paths alternate, so that drift in the machine's load hits both alike
+        for label, flags in paths:
             r = run_worker(["prago", str(EXAMPLE / "images"), str(EXAMPLE / "boxes.json"), str(workdir / f"{label}_{k}"),
                             "--camera-model", "PINHOLE", "--camera-params", PARAMS, *flags, *extra_w])
             if "error" in r:
                 raise SystemExit(f"bench: prago run failed ({label}): {r['error']}")
-            runs.append(r)
+            runs_of[label].append(r)
+    for label, runs in runs_of.items():
         out[label] = {
             "wall_s": statistics.mean(r["wall_s"] for r in runs),
+            "wall_median_s": statistics.median(r["wall_s"] for r in runs),
             "refinement_s": statistics.mean(r["timings"].get("refinement", 0.0) for r in runs),
             "rotation_averaging_s": statistics.mean(r["timings"].get("rotation_averaging", 0.0) for r in runs),
             "pipeline_s": statistics.mean(r["timings"]["total"] for r in runs),
@@ -126,7 +130,7 @@ def large_graph(n: int, weights: Path | None, seed: int = 0) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=8)
     ap.add_argument("--cameras", type=int, default=200)
     ap.add_argument("--weights", type=Path, default=None)
     ap.add_argument("--workdir", type=Path, default=ROOT / ".bench_cache" / "networks")
@@ -135,12 +139,13 @@ def main() -> None:
     a.workdir.mkdir(parents=True, exist_ok=True)
     res = {"example": example_runs(a.repeats, a.weights, a.workdir), "large_graph": large_graph(a.cameras, a.weights)}
     ex = res["example"]
-    print(f"\n## prago run on the shipped example (8 images, mean of {a.repeats} fresh processes)\n")
-    print("| path | process wall (s) | pipeline (s) | refinement (s) | rotation averaging (s) |")
-    print("|---|---|---|---|---|")
+    print(f"\n## prago run on the shipped example (8 images, {a.repeats} fresh processes per path)\n")
+    print("| path | process wall, mean (s) | process wall, median (s) | pipeline (s) | refinement (s) | rotation averaging (s) |")
+    print("|---|---|---|---|---|---|")
     for k, v in ex.items():
-        print(f"| {k} | {v['wall_s']:.2f} | {v['pipeline_s']:.2f} | {v['refinement_s']:.3f} | {v['rotation_averaging_s']:.3f} |")
-    print(f"\nadded by the networks: {ex['networks']['wall_s'] - ex['classical']['wall_s']:+.2f} s process wall, "
+        print(f"| {k} | {v['wall_s']:.2f} | {v['wall_median_s']:.2f} | {v['pipeline_s']:.2f} | {v['refinement_s']:.3f} | {v['rotation_averaging_s']:.3f} |")
+    print(f"\nadded by the networks: {ex['networks']['wall_s'] - ex['classical']['wall_s']:+.2f} s process wall "
+          f"(median {ex['networks']['wall_median_s'] - ex['classical']['wall_median_s']:+.2f} s), "
           f"{ex['networks']['pipeline_s'] - ex['classical']['pipeline_s']:+.2f} s pipeline "
           f"(networks used: {ex['networks']['networks']})")
     g = res["large_graph"]

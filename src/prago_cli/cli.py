@@ -126,17 +126,24 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
             attach_min_inliers, keypoints, rotation_averaging, refine, weights_dir, max_features, bundle_adjust, database, output_format, seed, threads, overwrite,
             as_json, plot, verbose, quiet) -> None:
     """Reconstruct IMAGES (a folder) with the objectness boxes in BOXES (prago-boxes/1 or COCO JSON)."""
+    loader = None
     try:
-        from prago_cli.config import RunConfig
         from prago_cli.errors import InputError, OutputExistsError
-        from prago_cli.io.cameras import parse_camera_params
 
-        _silence_colmap(verbose)
-        params = parse_camera_params(camera_params) if camera_params else None
         if output.exists() and not overwrite:
             raise OutputExistsError("output already exists (pass --overwrite to replace it)", path=output)
         if database is not None and database.exists() and not overwrite:
             raise OutputExistsError("database already exists (pass --overwrite to replace it)", path=database)
+        refine_mode = "auto" if refine is None else ("on" if refine else "off")
+        from prago_cli.networks.worker import start_loading
+
+        # before the pipeline's own imports: the networks' worker process imports torch beside them
+        loader = start_loading(refine_mode, rotation_averaging, weights_dir)
+        from prago_cli.config import RunConfig
+        from prago_cli.io.cameras import parse_camera_params
+
+        _silence_colmap(verbose)
+        params = parse_camera_params(camera_params) if camera_params else None
         if cameras_file is not None and not cameras_file.exists():
             raise InputError("cameras file not found", path=cameras_file)
         if plot is not None:
@@ -150,14 +157,16 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
             view_graph={"attach_min_inliers": attach_min_inliers},
             two_view={"keypoints": keypoints},
             rotation={"method": rotation_averaging},
-            networks={"refine": "auto" if refine is None else ("on" if refine else "off"),
-                      "weights_dir": str(weights_dir) if weights_dir is not None else None},
+            networks={"refine": refine_mode, "weights_dir": str(weights_dir) if weights_dir is not None else None},
             bundle_adjust={"enabled": bundle_adjust},
         )
-        summary = _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot)
+        summary = _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot, loader)
     except Exception as err:  # noqa: BLE001 - every failure gets one line and an exit code
         _fail(err, verbose)
         return
+    finally:
+        if loader is not None:
+            loader.close()
     if as_json:
         click.echo(json.dumps(summary, indent=1, default=str))
 
@@ -172,7 +181,7 @@ def _require_plotting(png: Path) -> None:
         raise InputError("the folder of the plot does not exist", path=Path(png).absolute().parent)
 
 
-def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot=None) -> dict:
+def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot=None, loader=None) -> dict:
     from prago_cli.io.colmap_model import model_to_reconstruction, write_models
     from prago_cli.pipeline import run
     from prago_cli.report import run_summary
@@ -180,7 +189,7 @@ def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose
     console = _console()
     show_progress = not quiet and sys.stderr.isatty()
     with _ProgressUI(show_progress) as progress:
-        result = run(images, boxes, cfg, progress=progress)
+        result = run(images, boxes, cfg, progress=progress, preload=loader)
     if not quiet:
         for w in result.warnings:
             console.print(f"[yellow]warning:[/] {w}", soft_wrap=True)

@@ -10,7 +10,6 @@ Progress is reported through ``progress(stage, done, total)``; nothing here prin
 from __future__ import annotations
 
 import dataclasses
-import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -96,14 +95,19 @@ def _pair_matches_explained(i: int, j: int, m: np.ndarray, R_ij: np.ndarray, nor
 
 def _matches_explained_score(component, matches, normalised, cameras, cfg: RunConfig):
     """Score of candidate rotations: putative matches of all pairs of the component that some translation
-    explains once the relative rotation is fixed (:func:`_pair_matches_explained`)."""
+    explains once the relative rotation is fixed (:func:`_pair_matches_explained`). Remembers what it
+    scored (the averager scores its solutions, and the winner is scored again against the network's)."""
     local = {g: k for k, g in enumerate(component)}
     comp = set(component)
     todo = [(p, m) for p, m in sorted(matches.items()) if p[0] in comp and p[1] in comp and len(m) >= cfg.two_view.min_matches]
+    seen: dict[bytes, float] = {}
 
     def score(R_abs: np.ndarray) -> float:
-        return float(sum(_pair_matches_explained(i, j, m, R_abs[local[j]] @ R_abs[local[i]].T, normalised, cameras, cfg)
-                         for (i, j), m in todo))
+        key = np.ascontiguousarray(R_abs, dtype=np.float64).tobytes()
+        if key not in seen:
+            seen[key] = float(sum(_pair_matches_explained(i, j, m, R_abs[local[j]] @ R_abs[local[i]].T, normalised, cameras, cfg)
+                                  for (i, j), m in todo))
+        return seen[key]
 
     return score
 
@@ -281,21 +285,34 @@ def run(
     boxes_path: Path,
     cfg: RunConfig = RunConfig(),
     progress: Progress | None = None,
+    preload=None,
 ) -> RunResult:
     """Reconstruct one COLMAP model per connected component of the view graph.
+
+    ``preload``: the networks already loading (:func:`prago_cli.networks.worker.start_loading` with this
+    ``cfg``'s settings); run closes it. Default: run starts it.
 
     Raises:
         InputError: bad images folder, boxes file or intrinsics (exit code 3).
         NoReconstructionError: valid inputs, but no component of two or more images (exit code 5).
     """
+    t_start = time.perf_counter()
+    if preload is None:
+        from prago_cli.networks.worker import start_loading
+
+        # importing torch (~1.4 s) and loading the scripted modules take longer than the networks run:
+        # do both in the background, behind feature extraction and matching
+        preload = start_loading(cfg.networks.refine, cfg.rotation.method, cfg.networks.weights_dir)
+    try:
+        return _run(images_dir, boxes_path, cfg, progress, preload, t_start)
+    finally:
+        if preload is not None:
+            preload.close()
+
+
+def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress | None, preload, t_start: float) -> RunResult:
     timer = _Timer(progress)
     warnings: list[str] = []
-    t_start = time.perf_counter()
-    preload = None
-    if cfg.networks.refine != "off" or cfg.rotation.method in ("auto", "prago"):
-        # importing torch (~1.4 s) and loading the scripted modules take longer than the networks run:
-        # do both in the background, behind feature extraction and matching (OpenCV releases the GIL)
-        preload = _Preload(_weights_folder(cfg))
     with timer.stage("inputs"):
         images = list_images(Path(images_dir))
         boxes_by_index, box_warnings = load_boxes(Path(boxes_path), images, cfg.boxes)
@@ -393,47 +410,19 @@ def _bundle_adjust(models, images, cameras, features, pairs, matches, normalised
 
 
 def _weights_folder(cfg: RunConfig) -> Path | None:
-    from prago_cli.networks.weights import default_weights_dir
+    from prago_cli.networks.worker import weights_folder
 
-    return Path(cfg.networks.weights_dir) if cfg.networks.weights_dir else default_weights_dir()
-
-
-class _Preload:
-    """Loads the networks of ``folder`` in a background thread; :meth:`result` waits and returns them.
-
-    A :class:`~prago_cli.errors.WeightsError` raised while loading is raised again by :meth:`result`, so
-    a missing or corrupt file is reported exactly as a load in the foreground would report it.
-    """
-
-    def __init__(self, folder: Path | None):
-        self.folder = folder
-        self._nets: dict | None = None
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            from prago_cli.networks.weights import load_modules  # imports torch: most of the cost
-
-            self._nets = load_modules(self.folder)  # folder None: raises "no network weights found"
-        except BaseException as err:  # noqa: BLE001 - handed to the caller of result()
-            self._error = err
-
-    def result(self) -> dict:
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self._nets
+    return weights_folder(cfg.networks.weights_dir)
 
 
-def _load_networks(cfg: RunConfig, num_images: int, preload: _Preload | None = None) -> tuple[dict | None, RunConfig, list[str]]:
+def _load_networks(cfg: RunConfig, num_images: int, preload=None) -> tuple[dict | None, RunConfig, list[str]]:
     """Resolve ``auto`` settings: the networks are the default whenever their weights load.
 
     An explicit request (``--refine``, ``--rotation-averaging prago``) with missing weights, or corrupt
     weights in any case, raises :class:`~prago_cli.errors.WeightsError`; with ``auto`` and no weights
-    installed at all, the classical path runs and a warning says so. ``preload`` holds the modules
-    loaded in the background (for the same folder), if they were.
+    installed at all, the classical path runs and a warning says so. ``preload`` (a
+    :func:`~prago_cli.networks.worker.start_loading` handle) holds the modules loaded in the background
+    for the same folder, if any.
     """
     want_refine = cfg.networks.refine in ("auto", "on")
     want_rago = cfg.rotation.method in ("auto", "prago")

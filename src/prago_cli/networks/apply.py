@@ -57,6 +57,26 @@ class inference:
         torch.set_num_threads(self.before)
 
 
+def run_module(module, *args):
+    """Call a scripted module on numpy arrays (and plain ints), under :class:`inference`; returns its
+    outputs as numpy arrays (tuples and lists kept). ``module`` may also be a
+    :class:`~prago_cli.networks.worker.RemoteModule`, which runs the same call in the worker process."""
+    if hasattr(module, "remote_call"):
+        return module.remote_call(args)
+    import torch
+
+    def to_numpy(x):
+        if isinstance(x, torch.Tensor):
+            return x.numpy()
+        if isinstance(x, (list, tuple)):
+            return type(x)(to_numpy(v) for v in x)
+        return x
+
+    with inference():
+        out = module(*[torch.from_numpy(a) if isinstance(a, np.ndarray) else a for a in args])
+    return to_numpy(out)
+
+
 def _normaliser(camera: CameraSpec):
     from prago_cli.two_view import normalise_keypoints
 
@@ -75,8 +95,6 @@ def refine_pairs(
     Returns (a copy of ``pairs`` with refined ``cam2_from_cam1`` for those pairs, a report with the
     number of pairs refined, how many flips the network chose and the mean rotation change in degrees).
     """
-    import torch
-
     todo = [p for p in sorted(selected) if pairs[p].cam2_from_cam1 is not None and len(pairs[p].box_matches) > 0]
     if not todo:
         return pairs, {"refined_pairs": 0}
@@ -89,12 +107,10 @@ def refine_pairs(
         [pairs[p].box_matches.pairs for p in todo],
         [(pairs[p].num_inliers, pairs[p].num_used, len(pairs[p].box_matches), pairs[p].median_tri_angle_deg) for p in todo],
     )
-    with inference():
-        pose, logits = module(*graph.refine_tensors())
-    pose = pose.numpy().astype(np.float64)
+    pose, logits = run_module(module, *graph.refine_arrays())
+    pose = pose.astype(np.float64)
     out = dict(pairs)
     changes = []
-    logits = logits.numpy()
     keep_threshold = float(getattr(module, "keep_threshold", 0.0))
     for k, p in enumerate(todo):
         if logits[k, 2] > keep_threshold:  # the gate keeps the input: keep it exactly (no float32 round trip)
@@ -118,15 +134,12 @@ def rago_rotations(
 ) -> np.ndarray:
     """RAGO-style averaging from ``init`` (N, 3, 3) over edges (E, 2) with ``cam_j_from_cam_i`` rotations
     (E, 3, 3) and (E, 5) support features; both directions are added here. Returns (N, 3, 3)."""
-    import torch
-
     E = len(edges)
-    ei = torch.from_numpy(np.concatenate([edges, edges[:, ::-1]]).astype(np.int64))
-    R = torch.from_numpy(np.concatenate([rel, np.swapaxes(rel, 1, 2)]).astype(np.float32))
-    feat = torch.from_numpy(np.concatenate([support, support]).astype(np.float32))
+    ei = np.ascontiguousarray(np.concatenate([edges, edges[:, ::-1]]).astype(np.int64))
+    R = np.concatenate([rel, np.swapaxes(rel, 1, 2)]).astype(np.float32)
+    feat = np.concatenate([support, support]).astype(np.float32)
     assert ei.shape[0] == 2 * E
-    with inference():
-        nodes, _ = module(ei, R, feat, torch.from_numpy(init.astype(np.float32)), int(iterations))
+    nodes, _ = run_module(module, ei, R, feat, init.astype(np.float32), int(iterations))
     from prago_cli.geometry.rotations import project_to_so3
 
-    return project_to_so3(nodes[-1].numpy().astype(np.float64))
+    return project_to_so3(nodes[-1].astype(np.float64))

@@ -1,0 +1,131 @@
+"""The networks' worker process: same outputs as in-process, the same errors for bad weights, and ``prago run``
+through it (a fresh process, where torch is not imported) writes the same model as the in-process path."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prago_cli.errors import EXIT_WEIGHTS, WeightsError
+from prago_cli.networks.apply import run_module
+from prago_cli.networks.weights import load_modules
+from prago_cli.networks.worker import NetworkWorker, ThreadLoader, start_loading
+
+from golden_inputs import WEIGHTS, rago_inputs, refine_inputs
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "examples" / "tum_fr3_office"
+INTRINSICS = ["--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6"]
+
+
+def _numpy(args) -> list:
+    return [a.numpy() if hasattr(a, "numpy") else a for a in args]
+
+
+@pytest.fixture(scope="module")
+def worker():
+    w = NetworkWorker(WEIGHTS)
+    yield w
+    w.close()
+
+
+def test_worker_outputs_equal_the_in_process_ones(worker):
+    local = load_modules(WEIGHTS)
+    remote = worker.result()
+    assert remote["manifest"] == local["manifest"]
+    assert remote["refine"].keep_threshold == float(local["refine"].keep_threshold)
+    for name, args in (("refine", refine_inputs()), ("rago", rago_inputs())):
+        got, want = run_module(remote[name], *_numpy(args)), run_module(local[name], *_numpy(args))
+        assert len(got) == len(want)
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype and np.array_equal(g, w)
+
+
+def test_worker_reports_a_failed_call(worker):
+    with pytest.raises(RuntimeError, match="network worker failed on 'rago'"):
+        run_module(worker.result()["rago"], np.zeros((3, 3), np.float32))
+
+
+def _bad_weights(tmp_path: Path, case: str) -> tuple[Path, str]:
+    weights = tmp_path / "weights"
+    shutil.copytree(WEIGHTS, weights)
+    entry = json.loads((weights / "manifest.json").read_text())["modules"]["rago"]["file"]
+    if case == "corrupt":
+        data = bytearray((weights / entry).read_bytes())
+        data[len(data) // 3] ^= 0xFF
+        (weights / entry).write_bytes(bytes(data))
+    else:
+        (weights / entry).unlink()
+    return weights, entry
+
+
+@pytest.mark.parametrize("case", ["corrupt", "missing"])
+def test_worker_raises_the_weights_error_of_a_local_load(tmp_path, case):
+    weights, entry = _bad_weights(tmp_path, case)
+    with pytest.raises(WeightsError) as local:
+        load_modules(weights)
+    w = NetworkWorker(weights)
+    try:
+        with pytest.raises(WeightsError) as remote:
+            w.result()
+        with pytest.raises(WeightsError):  # asked again: the same error, no hang
+            w.result()
+    finally:
+        w.close()
+    assert str(remote.value) == str(local.value) and entry in str(remote.value)
+
+
+def test_close_stops_the_child_at_once_and_twice():
+    w = NetworkWorker(WEIGHTS)
+    w.close()  # most likely still importing torch
+    assert w._proc.poll() is not None
+    w.close()
+
+
+def test_start_loading_only_when_the_networks_may_run():
+    assert start_loading("off", "irls", WEIGHTS) is None
+    assert start_loading("off", "glomap", WEIGHTS) is None
+    loader = start_loading("off", "auto", WEIGHTS)
+    try:  # torch is imported in this test process: a thread is enough
+        assert isinstance(loader, ThreadLoader) and set(loader.result()) >= {"refine", "rago", "manifest"}
+    finally:
+        loader.close()
+
+
+def _cli(args: list, cwd: Path) -> subprocess.CompletedProcess:
+    """``prago`` in a fresh process (torch not imported: the worker process path)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src")] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))}
+    return subprocess.run([sys.executable, "-m", "prago_cli", *map(str, args)], capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
+
+
+def test_prago_run_through_the_worker_writes_the_in_process_model(tmp_path):
+    from click.testing import CliRunner
+
+    from prago_cli.cli import main
+
+    fresh, here = tmp_path / "fresh", tmp_path / "here"
+    res = _cli(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", fresh, *INTRINSICS, "-q"], tmp_path)
+    assert res.returncode == 0, res.stderr
+    res2 = CliRunner().invoke(main, [str(a) for a in ["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", here, *INTRINSICS, "-q"]])
+    assert res2.exit_code == 0, res2.output
+    for f in sorted(p.name for p in (here / "0").iterdir()):
+        assert (fresh / "0" / f).read_bytes() == (here / "0" / f).read_bytes(), f
+    report = json.loads((fresh / "prago_run.json").read_text())
+    assert report["stats"]["networks"] == {"refine": True, "rotation_averaging": "prago"}
+
+
+def test_prago_run_through_the_worker_exits_6_on_corrupt_weights(tmp_path):
+    weights, entry = _bad_weights(tmp_path, "corrupt")
+    out = tmp_path / "out"
+    res = _cli(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--weights", weights], tmp_path)
+    assert res.returncode == EXIT_WEIGHTS
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and entry in lines[0] and "checksum" in lines[0]
+    assert not out.exists()
