@@ -56,7 +56,7 @@ def start_loading(refine: str, rotation_method: str, weights_dir: str | Path | N
     folder = weights_folder(weights_dir)
     if folder is None:
         return None
-    if "torch" in sys.modules:
+    if "torch" in sys.modules or not sys.executable:
         return ThreadLoader(folder)
     return NetworkWorker(folder)
 
@@ -150,8 +150,11 @@ class NetworkWorker:
         return self._nets
 
     def call(self, name: str, args: tuple) -> Any:
-        pickle.dump(("call", name, args), self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
-        self._proc.stdin.flush()
+        try:
+            pickle.dump(("call", name, args), self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            self._proc.stdin.flush()
+        except BrokenPipeError:
+            raise RuntimeError(f"the network worker process stopped unexpectedly (exit code {self._proc.wait()})") from None
         status, payload, _ = self._recv()
         if status != "ok":
             raise RuntimeError(f"the network worker failed on {name!r}: {payload}")
