@@ -89,6 +89,16 @@ def test_cli_json_has_every_pipeline_and_the_edge_statistics(tmp_path):
     assert 0.0 <= out["oracle_graphs_needing_an_edge_over_30_deg_pct"] <= 100.0
 
 
+def test_cli_table_names_every_pipeline_in_full(tmp_path):
+    path = tmp_path / "graphs.json"
+    write_posernet_json(path, {"test": list(generate_graphs(2, seed=4, split="test", cfg=SynthConfig(), workers=1))})
+    res = CliRunner().invoke(bench_cmd, [str(path), "--oracle", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    for name in PIPELINES + ORACLE_PIPELINES:
+        assert f" {name} " in res.output
+    assert "edges above 150°" in res.output
+
+
 def test_cli_missing_file_is_one_line(tmp_path):
     res = CliRunner().invoke(bench_cmd, [str(tmp_path / "nope.json")])
     assert res.exit_code == EXIT_INPUT

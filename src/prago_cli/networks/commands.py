@@ -20,11 +20,13 @@ def _console():
 def _fail(err: Exception) -> None:
     from prago_cli.errors import EXIT_INTERNAL, PragoError
 
+    from rich.markup import escape
+
     console = _console()
-    if isinstance(err, PragoError):
-        console.print(f"[bold red]error:[/] {err}", soft_wrap=True)
+    if isinstance(err, PragoError):  # messages may hold brackets (paths): never markup
+        console.print(f"[bold red]error:[/] {escape(str(err))}", soft_wrap=True)
         sys.exit(err.exit_code)
-    console.print(f"[bold red]internal error:[/] {type(err).__name__}: {err}", soft_wrap=True)
+    console.print(f"[bold red]internal error:[/] {escape(type(err).__name__ + ': ' + str(err))}", soft_wrap=True)
     sys.exit(EXIT_INTERNAL)
 
 
@@ -91,9 +93,12 @@ def _render(out: dict) -> None:
     from rich.table import Table
 
     console = _console()
+    if not console.is_terminal:  # a log file: the whole table, not squeezed into 80 columns
+        console.width = max(console.width, 140)
     table = Table(title=f"{out['n_graphs']} graphs", show_edge=False)
     cols = ["pipeline", "η rot", "<3°", "<5°", "<10°", "<30°", "<45°", "η pos", "<0.05", "<0.1", "<0.25", "<0.5", "<0.75"]
-    for c in cols:
+    table.add_column(cols[0], no_wrap=True)
+    for c in cols[1:]:
         table.add_column(c, justify="right")
     for name, s in out["pipelines"].items():
         rot, pos = s["rot_pct_below"], s["pos_pct_below"]
