@@ -32,7 +32,8 @@ def gt_intrinsics(dataset: Path) -> tuple[str, tuple[float, ...]]:
 
 
 class RssSampler:
-    """Samples this process's resident set size every few ms; peak per labelled interval."""
+    """Samples the resident set size of this process and its children (the networks' worker process of
+    ``prago run``) every few ms; peak per labelled interval."""
 
     def __init__(self, period_s: float = 0.005):
         self.period_s = period_s
@@ -42,12 +43,25 @@ class RssSampler:
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     @staticmethod
-    def rss_mb() -> float:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
+    def _vmrss_mb(pid: str) -> float:
+        try:
+            with open(f"/proc/{pid}/status") as f:
+                for line in f:
+                    if line.startswith("VmRSS:"):
+                        return int(line.split()[1]) / 1024.0
+        except OSError:  # a child that just ended
+            pass
         return 0.0
+
+    @classmethod
+    def rss_mb(cls) -> float:
+        children: set[str] = set()
+        for task in Path("/proc/self/task").glob("*"):
+            try:
+                children.update((task / "children").read_text().split())
+            except OSError:
+                pass
+        return cls._vmrss_mb("self") + sum(cls._vmrss_mb(c) for c in children)
 
     def _run(self) -> None:
         while not self._stop.is_set():
