@@ -111,8 +111,9 @@ def test_prago_run_through_the_worker_writes_the_in_process_model(tmp_path):
     from prago_cli.cli import main
 
     fresh, here = tmp_path / "fresh", tmp_path / "here"
-    res = _cli(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", fresh, *INTRINSICS, "-q"], tmp_path)
+    res = _cli(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", fresh, *INTRINSICS, "-q", "--json"], tmp_path)
     assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["num_registered"] == 8  # stdout carries the JSON only, nothing from the worker
     res2 = CliRunner().invoke(main, [str(a) for a in ["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", here, *INTRINSICS, "-q"]])
     assert res2.exit_code == 0, res2.output
     for f in sorted(p.name for p in (here / "0").iterdir()):
