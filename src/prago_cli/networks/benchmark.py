@@ -40,12 +40,11 @@ def _poses(pair_pose: np.ndarray) -> list[Rigid3]:
     return [Rigid3(quat_to_matrix(p[:4].astype(np.float64)), p[4:7] / max(np.linalg.norm(p[4:7]), 1e-12)) for p in pair_pose]
 
 
-def _run_net(module, graph_inputs) -> np.ndarray:
-    from prago_cli.networks.apply import inference
+def _run_net(module, arrays) -> np.ndarray:
+    from prago_cli.networks.apply import run_module
 
-    with inference():
-        pose, _ = module(*graph_inputs)
-    return pose.numpy().astype(np.float64)
+    pose, _ = run_module(module, *arrays)
+    return pose.astype(np.float64)
 
 
 def _average(method: str, n: int, idx: np.ndarray, rel: np.ndarray, w: np.ndarray, feat: np.ndarray, rago=None, iterations: int = 8):
@@ -96,11 +95,11 @@ def bench_graph(graph, nets: dict, iterations: int = 8, oracles: bool = False) -
         for p in PIPELINES + (ORACLE_PIPELINES if oracles else ()):
             out["pipelines"][p] = evaluate(gt, {}, names)
         return out
-    tensors = g.refine_tensors()
+    arrays = g.refine_arrays()
     inputs = {"raw": g.pair_pose.astype(np.float64)}
     if "refine_separate" in nets:
-        inputs["refined"] = _run_net(nets["refine_separate"], tensors)
-    joint = _run_net(nets["refine"], tensors) if "refine" in nets else None
+        inputs["refined"] = _run_net(nets["refine_separate"], arrays)
+    joint = _run_net(nets["refine"], arrays) if "refine" in nets else None
     R_gt = quat_to_matrix(gt_pose[:, :4].astype(np.float64))
     for key, pose in list(inputs.items()) + ([("prago", joint)] if joint is not None else []):
         out["edges"][key] = np.degrees(angle_between(quat_to_matrix(pose[:, :4]), R_gt)).tolist()

@@ -32,13 +32,8 @@ class NetGraph:
     det_bwd: np.ndarray  # (M, 22)
 
     def refine_arrays(self) -> list[np.ndarray]:
-        """The refinement module's inputs, in its argument order."""
+        """The refinement module's inputs, in its argument order (for :func:`~prago_cli.networks.apply.run_module`)."""
         return [self.node_x, self.pair_index, self.pair_pose, self.pair_feat, self.det_pair, self.det_fwd, self.det_bwd]
-
-    def refine_tensors(self):
-        import torch
-
-        return [torch.from_numpy(a) for a in self.refine_arrays()]
 
 
 def pair_features(num_inliers: float, num_used: float, num_boxes: float, tri_angle_deg: float) -> np.ndarray:
