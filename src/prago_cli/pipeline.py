@@ -385,6 +385,8 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
     timer.timings.setdefault("refinement", 0.0)
     counts["num_registered_images"] = int(sum(len(m.image_ids) for m in models))
     timer.timings["total"] = time.perf_counter() - t_start
+    if preload is not None:
+        warnings += preload.notes  # e.g. the worker process failed and the networks ran here instead
     return RunResult(
         images=images, cameras=cameras, features=features, pairs=pairs, models=models, left_out=left_out,
         stats=counts, timings=timer.timings, config=cfg.to_dict(), warnings=warnings,

@@ -82,6 +82,51 @@ def test_worker_raises_the_weights_error_of_a_local_load(tmp_path, case):
     assert str(remote.value) == str(local.value) and entry in str(remote.value)
 
 
+def test_a_dead_worker_falls_back_to_loading_here():
+    w = NetworkWorker(WEIGHTS)
+    try:
+        w._proc.kill()  # as if it crashed before it answered
+        nets = w.result()
+        assert not hasattr(nets["refine"], "remote_call")  # the in-process modules
+        want = run_module(load_modules(WEIGHTS)["rago"], *_numpy(rago_inputs()))
+        assert all(np.array_equal(a, b) for a, b in zip(run_module(nets["rago"], *_numpy(rago_inputs())), want))
+        assert len(w.notes) == 1 and "worker process failed" in w.notes[0]
+    finally:
+        w.close()
+
+
+def test_a_worker_dying_between_calls_falls_back_for_the_call():
+    w = NetworkWorker(WEIGHTS)
+    try:
+        rago = w.result()["rago"]
+        w._proc.kill()
+        w._proc.wait()
+        got = run_module(rago, *_numpy(rago_inputs()))
+        want = run_module(load_modules(WEIGHTS)["rago"], *_numpy(rago_inputs()))
+        assert all(np.array_equal(a, b) for a, b in zip(got, want)) and len(w.notes) == 1
+    finally:
+        w.close()
+
+
+def test_no_process_can_start_loads_in_a_thread(monkeypatch):
+    import subprocess as sp
+
+    import prago_cli.networks.worker as worker_mod
+
+    def refuse(*a, **k):
+        raise OSError("no processes here")
+
+    monkeypatch.setattr(worker_mod, "_torch_imported", lambda: False)  # as in a fresh `prago run` process
+    monkeypatch.setattr(sp, "Popen", refuse)
+    loader = worker_mod.start_loading("auto", "auto", WEIGHTS)
+    monkeypatch.undo()
+    try:
+        assert isinstance(loader, ThreadLoader) and "no processes here" in loader.notes[0]
+        assert set(loader.result()) >= {"refine", "rago"}
+    finally:
+        loader.close()
+
+
 def test_close_stops_the_child_at_once_and_twice():
     w = NetworkWorker(WEIGHTS)
     w.close()  # most likely still importing torch

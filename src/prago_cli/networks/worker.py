@@ -13,7 +13,7 @@ numpy arrays in, numpy arrays out, computed by the same TorchScript modules unde
 Protocol (pickle frames on the child's stdin/stdout; the child's own prints go to stderr):
 child -> ``("ok", {"manifest": ..., "attrs": {name: {...}}})`` once loaded, or ``("weights_error",
 message, path)`` / ``("error", text, None)``; then per request ``("call", name, args)`` ->
-``("ok", outputs, None)`` or ``("error", traceback, None)``; end of input (or a kill) stops it.
+``("ok", outputs, None)`` or ``("call_error", traceback, None)``; end of input (or a kill) stops it.
 """
 
 from __future__ import annotations
@@ -42,6 +42,10 @@ def weights_folder(weights_dir: str | Path | None) -> Path | None:
     return Path(weights_dir) if weights_dir else default_weights_dir()
 
 
+def _torch_imported() -> bool:
+    return "torch" in sys.modules
+
+
 def start_loading(refine: str, rotation_method: str, weights_dir: str | Path | None):
     """Start loading the networks in the background, if the run may use them; None otherwise.
 
@@ -56,9 +60,14 @@ def start_loading(refine: str, rotation_method: str, weights_dir: str | Path | N
     folder = weights_folder(weights_dir)
     if folder is None:
         return None
-    if "torch" in sys.modules or not sys.executable:
+    if _torch_imported() or not sys.executable:
         return ThreadLoader(folder)
-    return NetworkWorker(folder)
+    try:
+        return NetworkWorker(folder)
+    except OSError as err:  # no process can be started here: load in this process instead
+        loader = ThreadLoader(folder)
+        loader.notes.append(f"could not start the networks' worker process ({err}); loaded them in this process")
+        return loader
 
 
 class ThreadLoader:
@@ -70,6 +79,7 @@ class ThreadLoader:
 
     def __init__(self, folder: Path):
         self.folder = folder
+        self.notes: list[str] = []  # what the run should report about the loading
         self._nets: dict | None = None
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -110,14 +120,18 @@ class RemoteModule:
 class NetworkWorker:
     """Loads the modules of ``folder`` in a child process; :meth:`result` waits for them.
 
-    Always :meth:`close` it (the child also stops when this process ends, since its input closes).
+    The worker only saves time: if it dies or fails for any reason but bad weights, the modules are loaded
+    in this process instead and ``notes`` says so. Always :meth:`close` it (the child also stops when this
+    process ends, since its input closes).
     """
 
     def __init__(self, folder: Path):
         import prago_cli
 
         self.folder = folder
+        self.notes: list[str] = []  # what the run should report about the loading
         self._nets: dict | None = None
+        self._local: dict | None = None  # the modules loaded here, once the worker failed
         self._error: BaseException | None = None
         env = dict(os.environ)
         # the child imports this very package, wherever this process found it
@@ -129,13 +143,21 @@ class NetworkWorker:
     def _recv(self) -> tuple:
         try:
             return pickle.load(self._proc.stdout)
-        except (EOFError, pickle.UnpicklingError):
-            code = self._proc.wait()
-            raise RuntimeError(f"the network worker process stopped unexpectedly (exit code {code})") from None
+        except (EOFError, pickle.UnpicklingError, OSError):
+            return ("error", f"it stopped (exit code {self._proc.wait()})", None)
+
+    def _load_here(self, why: str) -> dict:
+        if self._local is None:
+            from prago_cli.networks.weights import load_modules
+
+            self.notes.append(f"the networks' worker process failed ({why}); loaded them in this process")
+            self._local = load_modules(self.folder)
+        return self._local
 
     def result(self) -> dict:
-        """``{"refine": RemoteModule, "rago": RemoteModule, "manifest": dict}``; raises
-        :class:`~prago_cli.errors.WeightsError` exactly as a load in this process would."""
+        """``{"refine": module, "rago": module, "manifest": dict}`` (:class:`RemoteModule` handles while
+        the worker serves); raises :class:`~prago_cli.errors.WeightsError` exactly as a load in this
+        process would."""
         if self._nets is None and self._error is None:
             status, payload, path = self._recv()
             if status == "ok":
@@ -144,21 +166,30 @@ class NetworkWorker:
             elif status == "weights_error":
                 self._error = WeightsError(payload, path=path)
             else:
-                self._error = RuntimeError(f"the network worker could not load the weights: {payload}")
+                try:
+                    self._nets = self._load_here(payload)
+                except BaseException as err:  # noqa: BLE001 - raised again on every call, as ThreadLoader does
+                    self._error = err
         if self._error is not None:
             raise self._error
         return self._nets
 
     def call(self, name: str, args: tuple) -> Any:
-        try:
-            pickle.dump(("call", name, args), self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
-            self._proc.stdin.flush()
-        except BrokenPipeError:
-            raise RuntimeError(f"the network worker process stopped unexpectedly (exit code {self._proc.wait()})") from None
-        status, payload, _ = self._recv()
-        if status != "ok":
-            raise RuntimeError(f"the network worker failed on {name!r}: {payload}")
-        return payload
+        if self._local is None:
+            try:
+                pickle.dump(("call", name, args), self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                self._proc.stdin.flush()
+                status, payload, _ = self._recv()
+            except OSError:  # the pipe broke: the child is gone
+                status, payload = "error", f"it stopped (exit code {self._proc.wait()})"
+            if status == "ok":
+                return payload
+            if status == "call_error":  # the call itself failed: it would fail here too
+                raise RuntimeError(f"the network worker failed on {name!r}: {payload}")
+            self._load_here(payload)
+        from prago_cli.networks.apply import run_module
+
+        return run_module(self._local[name], *args)
 
     def close(self) -> None:
         """Stop the child now (it holds nothing worth a graceful exit, and may still be importing torch).
@@ -213,7 +244,7 @@ def _serve(folder: Path) -> None:
         except Exception:  # noqa: BLE001
             import traceback
 
-            send(("error", traceback.format_exc(limit=3), None))
+            send(("call_error", traceback.format_exc(limit=3), None))
 
 
 if __name__ == "__main__":
