@@ -258,17 +258,9 @@ def test_database_and_bundle_adjust(tmp_path):
 
 
 @pytest.mark.parametrize("case", ["corrupt", "missing"])
-def test_bad_weights_exit_6_and_write_nothing(case, tmp_path):
+def test_bad_weights_exit_6_and_write_nothing(case, tmp_path, damaged_weights):
     """Weights are loaded in the background behind feature extraction; a bad file still fails cleanly."""
-    weights = tmp_path / "weights"
-    shutil.copytree(Path(__file__).resolve().parents[1] / "weights", weights)
-    entry = json.loads((weights / "manifest.json").read_text())["modules"]["refine"]["file"]
-    if case == "corrupt":
-        data = bytearray((weights / entry).read_bytes())
-        data[len(data) // 2] ^= 0xFF
-        (weights / entry).write_bytes(bytes(data))
-    else:
-        (weights / entry).unlink()
+    weights, entry = damaged_weights(case, "refine")
     out = tmp_path / "out"
     res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--weights", weights])
     assert res.exit_code == 6

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -53,22 +52,9 @@ def test_worker_reports_a_failed_call(worker):
         run_module(worker.result()["rago"], np.zeros((3, 3), np.float32))
 
 
-def _bad_weights(tmp_path: Path, case: str) -> tuple[Path, str]:
-    weights = tmp_path / "weights"
-    shutil.copytree(WEIGHTS, weights)
-    entry = json.loads((weights / "manifest.json").read_text())["modules"]["rago"]["file"]
-    if case == "corrupt":
-        data = bytearray((weights / entry).read_bytes())
-        data[len(data) // 3] ^= 0xFF
-        (weights / entry).write_bytes(bytes(data))
-    else:
-        (weights / entry).unlink()
-    return weights, entry
-
-
 @pytest.mark.parametrize("case", ["corrupt", "missing"])
-def test_worker_raises_the_weights_error_of_a_local_load(tmp_path, case):
-    weights, entry = _bad_weights(tmp_path, case)
+def test_worker_raises_the_weights_error_of_a_local_load(case, damaged_weights):
+    weights, entry = damaged_weights(case, "rago")
     with pytest.raises(WeightsError) as local:
         load_modules(weights)
     w = NetworkWorker(weights)
@@ -167,8 +153,8 @@ def test_prago_run_through_the_worker_writes_the_in_process_model(tmp_path):
     assert report["stats"]["networks"] == {"refine": True, "rotation_averaging": "prago"}
 
 
-def test_prago_run_through_the_worker_exits_6_on_corrupt_weights(tmp_path):
-    weights, entry = _bad_weights(tmp_path, "corrupt")
+def test_prago_run_through_the_worker_exits_6_on_corrupt_weights(tmp_path, damaged_weights):
+    weights, entry = damaged_weights("corrupt", "rago")
     out = tmp_path / "out"
     res = _cli(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--weights", weights], tmp_path)
     assert res.returncode == EXIT_WEIGHTS
