@@ -411,12 +411,6 @@ def _bundle_adjust(models, images, cameras, features, pairs, matches, normalised
     return out, cameras
 
 
-def _weights_folder(cfg: RunConfig) -> Path | None:
-    from prago_cli.networks.worker import weights_folder
-
-    return weights_folder(cfg.networks.weights_dir)
-
-
 def _load_networks(cfg: RunConfig, num_images: int, preload=None) -> tuple[dict | None, RunConfig, list[str]]:
     """Resolve ``auto`` settings: the networks are the default whenever their weights load.
 
@@ -435,8 +429,9 @@ def _load_networks(cfg: RunConfig, num_images: int, preload=None) -> tuple[dict 
         want_refine = want_rago = False
     if want_refine or want_rago:
         from prago_cli.networks.weights import load_modules
+        from prago_cli.networks.worker import weights_folder
 
-        folder = _weights_folder(cfg)
+        folder = weights_folder(cfg.networks.weights_dir)
         explicit = cfg.networks.refine == "on" or cfg.rotation.method == "prago"
         if folder is None and not explicit:
             notes.append("no network weights installed: classical refinement-free path (prago info shows where weights are looked for)")
