@@ -20,6 +20,9 @@ T_START = time.perf_counter()
 
 def prago_main(argv: list[str]) -> dict:
     opts = argv[3:]
+    from prago_cli.cli import single_thread_blas
+
+    single_thread_blas()  # as `prago` does, before numpy loads
     from prago_cli.networks.worker import start_loading
 
     # as `prago run` does: the networks start loading before the pipeline's imports

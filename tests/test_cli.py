@@ -267,3 +267,18 @@ def test_bad_weights_exit_6_and_write_nothing(case, tmp_path, damaged_weights):
     line = _one_line_error(res)
     assert entry in line and ("checksum" in line if case == "corrupt" else "missing" in line)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("preset, numpy_first, want", [(None, False, "1"), ("3", False, "3"), (None, True, None)])
+def test_single_thread_blas_only_before_numpy_and_never_over_the_users_setting(preset, numpy_first, want):
+    import os
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if preset is not None:
+        env["OPENBLAS_NUM_THREADS"] = preset
+    code = ("import numpy\n" if numpy_first else "") + (
+        "import os\nfrom prago_cli.cli import single_thread_blas\nsingle_thread_blas()\n"
+        "print(os.environ.get('OPENBLAS_NUM_THREADS'))\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert out == str(want)

@@ -7,6 +7,7 @@ Logs and progress go to stderr; ``--json`` puts a machine-readable summary on st
 from __future__ import annotations
 
 import json
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -18,6 +19,17 @@ from prago_cli import __version__
 from prago_cli.errors import EXIT_INTERNAL, PragoError
 
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+
+
+def single_thread_blas() -> None:
+    """One OpenBLAS thread for this process, unless the user set it (call before numpy loads; no effect after).
+
+    A run's matrices are small or, in matching, memory-bound: measured on two cores, a second OpenBLAS
+    thread made runs slower (it spins waiting for work, taking a core from OpenCV and from the networks'
+    worker process): the classical path on the example 1.86 s -> 1.63 s, fountain matching 3.07 s -> 2.46 s.
+    """
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def _console():
@@ -95,6 +107,7 @@ def main() -> None:
     Exit codes: 0 ok, 1 internal error, 2 bad command line, 3 bad input,
     4 output exists (use --overwrite), 5 nothing could be reconstructed, 6 network weights missing/corrupt.
     """
+    single_thread_blas()
 
 
 @main.command("run", context_settings=CONTEXT_SETTINGS)

@@ -47,6 +47,17 @@ def test_worker_outputs_equal_the_in_process_ones(worker):
             assert g.dtype == w.dtype and np.array_equal(g, w)
 
 
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="reads the child's environment from /proc")
+def test_worker_runs_single_threaded_without_backend_scan(worker):
+    environ = Path(f"/proc/{worker._proc.pid}/environ").read_bytes().split(b"\0")
+    for setting in (b"OMP_NUM_THREADS=1", b"OPENBLAS_NUM_THREADS=1", b"MKL_NUM_THREADS=1", b"TORCH_DEVICE_BACKEND_AUTOLOAD=0"):
+        assert setting in environ
+    worker.result()
+    import gc
+
+    assert gc.isenabled()  # the child turned its collector off for the import only: this process's is untouched
+
+
 def test_worker_reports_a_failed_call(worker):
     with pytest.raises(RuntimeError, match="network worker failed on 'rago'"):
         run_module(worker.result()["rago"], np.zeros((3, 3), np.float32))

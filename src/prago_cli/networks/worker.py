@@ -137,6 +137,11 @@ class NetworkWorker:
         # the child imports this very package, wherever this process found it
         package_root = str(Path(prago_cli.__file__).resolve().parents[1])
         env["PYTHONPATH"] = os.pathsep.join([package_root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+        # the child runs torch on one thread (as the modules are called in a run) and its numpy does nothing
+        # heavy: BLAS thread pools there would only spin against the run for the two cores
+        env.update({name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")})
+        # nor does it look for out-of-tree device backends (an entry-point scan of every installed package)
+        env["TORCH_DEVICE_BACKEND_AUTOLOAD"] = "0"
         args = [sys.executable, "-m", "prago_cli.networks.worker", str(folder)]
         self._proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
 
@@ -217,6 +222,11 @@ def _serve(folder: Path) -> None:
         pickle.dump(msg, out, protocol=pickle.HIGHEST_PROTOCOL)
         out.flush()
 
+    import gc
+
+    # importing torch allocates hundreds of thousands of long-lived objects: with the collector on, it scans
+    # them again and again (about a tenth of the import's CPU, taken from the run beside it)
+    gc.disable()
     try:
         from prago_cli.networks.weights import load_modules
 
@@ -230,6 +240,9 @@ def _serve(folder: Path) -> None:
     attrs = {name: {"keep_threshold": float(getattr(m, "keep_threshold", 0.0))} for name, m in nets.items() if name != "manifest"}
     send(("ok", {"manifest": nets["manifest"], "attrs": attrs}, None))
     from prago_cli.networks.apply import run_module
+
+    gc.freeze()  # what the import left is never garbage: keep it out of every later collection
+    gc.enable()
 
     while True:
         try:
