@@ -4,8 +4,10 @@
 
 1. **The shipped example** (``examples/tum_fr3_office``, 8 images, in the repository): ``prago run`` with
    the networks (the default) and with the classical path (``--no-refine --rotation-averaging irls``),
-   each ``--repeats`` times in a fresh process, the two alternating. Reported: process wall time (mean and
-   median), the refinement stage, the rotation-averaging stage and the pipeline total (means), and the
+   each ``--repeats`` times, the two alternating, each run the real command line in a fresh process
+   (``python -m prago_cli run``, nothing of the bench inside it). Reported: process wall time seen from
+   outside (mean and median), CPU time (the process and its worker), the refinement stage, the
+   rotation-averaging stage and the pipeline total (means, from ``prago_run.json``), and the
    differences, which are what the networks add (torch is imported by a worker process that starts before
    the pipeline's imports; what it costs the run shows in the wall time).
 2. **A large graph**: ``--cameras`` cameras on a circle looking inwards, every camera paired with its 20
@@ -29,10 +31,35 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, run_worker  # noqa: E402
+from _common import ROOT  # noqa: E402
 
 EXAMPLE = ROOT / "examples" / "tum_fr3_office"
 PARAMS = "535.4,539.2,320.1,247.6"
+
+
+def cli_run(argv: list[str], out: Path) -> dict:
+    """``prago run ... -o OUT`` exactly as a user starts it (``python -m prago_cli``, a fresh process, nothing
+    of the bench inside it): wall time seen from outside, CPU time of the process and of the children it
+    waited for (the networks' worker), and the stage timings from ``OUT/prago_run.json``."""
+    import os
+    import shutil
+    import subprocess
+
+    shutil.rmtree(out, ignore_errors=True)
+    log = out.with_suffix(".stderr")
+    with open(log, "wb") as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "prago_cli", "run", *argv, "-o", str(out), "-q"],
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        lines = log.read_text(errors="replace").strip().splitlines() or ["failed"]
+        raise SystemExit(f"bench: prago run failed (exit {proc.returncode}): {lines[-1]}")
+    report = json.loads((out / "prago_run.json").read_text())
+    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "timings": report["timings_s"],
+            "networks": report["stats"].get("networks")}
 
 
 def example_runs(repeats: int, weights: Path | None, workdir: Path) -> dict:
@@ -42,15 +69,14 @@ def example_runs(repeats: int, weights: Path | None, workdir: Path) -> dict:
     runs_of: dict[str, list[dict]] = {label: [] for label, _ in paths}
     for k in range(repeats):  # the two paths alternate, so that drift in the machine's load hits both alike
         for label, flags in paths:
-            r = run_worker(["prago", str(EXAMPLE / "images"), str(EXAMPLE / "boxes.json"), str(workdir / f"{label}_{k}"),
-                            "--camera-model", "PINHOLE", "--camera-params", PARAMS, *flags, *extra_w])
-            if "error" in r:
-                raise SystemExit(f"bench: prago run failed ({label}): {r['error']}")
-            runs_of[label].append(r)
+            runs_of[label].append(cli_run([str(EXAMPLE / "images"), str(EXAMPLE / "boxes.json"),
+                                           "--camera-model", "PINHOLE", "--camera-params", PARAMS, *flags, *extra_w],
+                                          workdir / label))
     for label, runs in runs_of.items():
         out[label] = {
             "wall_s": statistics.mean(r["wall_s"] for r in runs),
             "wall_median_s": statistics.median(r["wall_s"] for r in runs),
+            "cpu_s": statistics.mean(r["cpu_s"] for r in runs),
             "refinement_s": statistics.mean(r["timings"].get("refinement", 0.0) for r in runs),
             "rotation_averaging_s": statistics.mean(r["timings"].get("rotation_averaging", 0.0) for r in runs),
             "pipeline_s": statistics.mean(r["timings"]["total"] for r in runs),
@@ -140,10 +166,10 @@ def main() -> None:
     res = {"example": example_runs(a.repeats, a.weights, a.workdir), "large_graph": large_graph(a.cameras, a.weights)}
     ex = res["example"]
     print(f"\n## prago run on the shipped example (8 images, {a.repeats} fresh processes per path)\n")
-    print("| path | process wall, mean (s) | process wall, median (s) | pipeline (s) | refinement (s) | rotation averaging (s) |")
-    print("|---|---|---|---|---|---|")
+    print("| path | process wall, mean (s) | process wall, median (s) | CPU, mean (s) | pipeline (s) | refinement (s) | rotation averaging (s) |")
+    print("|---|---|---|---|---|---|---|")
     for k, v in ex.items():
-        print(f"| {k} | {v['wall_s']:.2f} | {v['wall_median_s']:.2f} | {v['pipeline_s']:.2f} | {v['refinement_s']:.3f} | {v['rotation_averaging_s']:.3f} |")
+        print(f"| {k} | {v['wall_s']:.2f} | {v['wall_median_s']:.2f} | {v['cpu_s']:.2f} | {v['pipeline_s']:.2f} | {v['refinement_s']:.3f} | {v['rotation_averaging_s']:.3f} |")
     print(f"\nadded by the networks: {ex['networks']['wall_s'] - ex['classical']['wall_s']:+.2f} s process wall "
           f"(median {ex['networks']['wall_median_s'] - ex['classical']['wall_median_s']:+.2f} s), "
           f"{ex['networks']['pipeline_s'] - ex['classical']['pipeline_s']:+.2f} s pipeline "
