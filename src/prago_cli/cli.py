@@ -26,8 +26,8 @@ def single_thread_blas() -> None:
 
     A run's matrices are small or, in matching, memory-bound: measured on two cores, a second OpenBLAS
     thread made runs slower (it spins waiting for work, taking a core from OpenCV and from the networks'
-    worker process): the classical path on the example 0.1-0.35 s faster (three sittings, e.g. 1.88 s -> 1.63 s), matching on
-    four fountain subsets 3.07 s -> 2.46 s.
+    worker process). With one thread the classical path on the example ran 0.1-0.35 s faster (three
+    sittings, e.g. 1.88 s -> 1.63 s) and matching on four fountain subsets 3.07 s -> 2.46 s.
     """
     if "numpy" not in sys.modules:
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
