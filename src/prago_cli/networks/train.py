@@ -96,7 +96,7 @@ def stage_loss(stage: str, nets: dict, batch: Batch, cfg: TrainConfig, iteration
         edge_rot, edge_feat = _rago_inputs(batch, pair_pose)
         nodes, edges = nets["rago"](batch.rago_edges, edge_rot, edge_feat, batch.init_rot, iterations)
         l_avg = rago_loss(nodes, edges, batch.rago_edges, batch.gt_rel)
-        metrics["l_avg"] = float(l_avg)
+        metrics["l_avg"] = float(l_avg.detach())
         loss = loss + (cfg.beta if stage == "joint" else 1.0) * l_avg
     return loss, metrics
 
