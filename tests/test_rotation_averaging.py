@@ -8,6 +8,7 @@ import pytest
 from prago_cli.geometry.rotations import random_rotation, so3_exp
 from prago_cli.rotation_averaging import (
     RotationAveragingConfig,
+    arrange_parts,
     average_rotations,
     irls_rotation_averaging,
     residuals,
@@ -140,3 +141,28 @@ def test_average_rotations_trivial_and_errors(rng):
     assert align_rotations(out, R).max() < 1e-5
     with pytest.raises(ValueError):
         average_rotations(2, edges, _relative(R, edges), cfg=RotationAveragingConfig(method="nope"))
+
+
+def test_arrange_parts_keeps_each_part_and_takes_the_arrangement(rng):
+    truth = random_rotation(rng, 7)
+    parts = [[0, 1, 2], [3, 4, 5], [6]]
+    # inside: exact within each part, each part turned by its own arbitrary world rotation
+    inside = truth.copy()
+    for part in parts:
+        inside[part] = truth[part] @ random_rotation(rng)
+    # arrangement: every camera a few degrees off the truth
+    arrangement = np.array([R @ so3_exp(np.radians(rng.normal(0, 2.0, 3))) for R in truth])
+    out = arrange_parts(inside, arrangement, parts)
+    for part in parts:  # relative rotations within a part are exactly the inside ones
+        for i in part:
+            for j in part:
+                assert np.allclose(out[j] @ out[i].T, inside[j] @ inside[i].T, atol=1e-12)
+    assert np.allclose(out[6], arrangement[6])
+    assert np.allclose(np.einsum("kij,kil->kjl", out, out), np.eye(3), atol=1e-12)
+    # and the parts sit where the arrangement puts them: close to the truth (up to one global rotation)
+    err = align_rotations(out, truth)
+    err_arr = align_rotations(arrangement, truth)
+    assert np.max(err) < 6.0 and np.max(err) <= np.max(err_arr) + 1.0
+    # one part holding every camera: the inside solution itself, in the arrangement's frame
+    whole = arrange_parts(inside[:3], arrangement[:3], [[0, 1, 2]])
+    assert np.allclose(whole[1] @ whole[0].T, inside[1] @ inside[0].T, atol=1e-12)

@@ -24,7 +24,7 @@ from prago_cli.geometry.rigid import Rigid3
 from prago_cli.io.boxes import load_boxes
 from prago_cli.io.cameras import resolve_cameras
 from prago_cli.io.images import list_images
-from prago_cli.rotation_averaging import average_rotations
+from prago_cli.rotation_averaging import arrange_parts, average_rotations
 from prago_cli.translation_averaging import average_translations, edge_directions, refine_positions_with_points, weakly_constrained
 from prago_cli.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
 from prago_cli.two_view import estimate_all_pairs, normalise_keypoints, translation_given_rotation
@@ -188,6 +188,7 @@ def reconstruct_component(
     ra_edges = sorted(set(cand) | set(graph_edges)) if cfg.rotation.edges == "candidates" else graph_edges
     idx, R_rel, t_rel, w = edge_arrays(component, ra_edges, pairs)
     network_rotations: dict | None = None
+    attach = set(attach_edges)
     with timer.stage("rotation_averaging"):
         score = _matches_explained_score(component, matches, normalised, cameras, cfg)
         classical = cfg.rotation if cfg.rotation.method != "prago" else dataclasses.replace(cfg.rotation, method="irls")
@@ -201,15 +202,23 @@ def reconstruct_component(
 
             iterations = cfg.networks.rago_iterations or trained_rago_iterations(nets)
             R_net = rago_rotations(nets["rago"], n, idx, R_rel, support, R_abs, iterations)
-            # the network's rotations replace IRLS's only when they explain clearly more putative matches
-            # (the score that already chooses between IRLS's hypotheses; cfg.networks.margin): a learned
-            # averager that moves a good solution is caught here, and ties keep the classical answer
             s_net, s_irls = score(R_net), score(R_abs)
-            used = s_net > cfg.networks.margin * s_irls
-            network_rotations = {"used": bool(used), "matches_explained_network": s_net, "matches_explained_irls": s_irls}
-            if used:
-                R_abs = R_net
-    attach = set(attach_edges)
+            # parts of the component that only attach-tier pairs (too few inliers for an edge) hold together
+            parts = _components_of(component, [e for e in graph_edges if e not in attach])
+            if len(parts) > 1 and cfg.networks.arrange_parts:
+                # between such parts the image matches cannot judge (the score counts a handful either
+                # way): the network places the parts, IRLS keeps the rotations within each part
+                R_abs = arrange_parts(R_abs, R_net, [[local[g] for g in part] for part in parts])
+                network_rotations = {"used": True, "rule": "parts", "parts": len(parts)}
+            else:
+                # the network's rotations replace IRLS's only when they explain clearly more putative matches
+                # (the score that already chooses between IRLS's hypotheses; cfg.networks.margin): a learned
+                # averager that moves a good solution is caught here, and ties keep the classical answer
+                used = s_net > cfg.networks.margin * s_irls
+                network_rotations = {"used": bool(used), "rule": "matches"}
+                if used:
+                    R_abs = R_net
+            network_rotations.update(matches_explained_network=s_net, matches_explained_irls=s_irls)
     with timer.stage("translation_averaging"):
         # With the global rotations fixed, re-estimate every pair's translation direction (2-point
         # RANSAC on all its putative matches): a pair whose 5-point rotation was wrong gets a wrong t

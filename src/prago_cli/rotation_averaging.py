@@ -199,6 +199,31 @@ def spanning_tree_hypotheses(
     return out
 
 
+def arrange_parts(R_inside: np.ndarray, R_arrangement: np.ndarray, parts: list[list[int]]) -> np.ndarray:
+    """Each part's relative rotations from ``R_inside``, the parts placed as ``R_arrangement`` places them.
+
+    For part ``P`` the world-side rotation ``G_P = argmin_G sum_{k in P} |R_inside_k G - R_arrangement_k|_F``
+    (the projection of ``sum_k R_inside_k^T R_arrangement_k`` onto SO(3)) carries ``R_inside`` onto
+    ``R_arrangement`` as a whole; the result is ``R_inside_k G_P``, so ``R_j R_i^T`` within a part is
+    exactly ``R_inside``'s. A one-camera part takes ``R_arrangement``'s rotation.
+
+    Args:
+        R_inside, R_arrangement: (n, 3, 3) ``cam_from_world`` rotations of the same cameras.
+        parts: disjoint lists of camera indices; cameras in no part keep ``R_arrangement``'s rotation.
+
+    Returns:
+        (n, 3, 3) rotations.
+    """
+    from prago_cli.geometry.rotations import project_to_so3
+
+    out = np.array(R_arrangement, dtype=np.float64)
+    for part in parts:
+        k = np.asarray(part, dtype=np.int64)
+        G = project_to_so3(np.einsum("kba,kbc->ac", R_inside[k], R_arrangement[k])[None])[0]
+        out[k] = R_inside[k] @ G
+    return out
+
+
 def consensus_score(R: np.ndarray, edges: np.ndarray, rel: np.ndarray, weights: np.ndarray, thr_deg: float = 5.0) -> float:
     """Support of a solution: sum of sqrt(weight) over the edges it explains within ``thr_deg``."""
     ok = np.linalg.norm(residuals(R, edges, rel), axis=1) < np.deg2rad(thr_deg)

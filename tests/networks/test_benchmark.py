@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from prago_cli.errors import EXIT_INPUT
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.io.posernet_json import write_posernet_json
-from prago_cli.networks.benchmark import ORACLE_PIPELINES, PIPELINES, bench_graph
+from prago_cli.networks.benchmark import ORACLE_PIPELINES, PIPELINES, _average, _solid_parts, bench_graph
 from prago_cli.networks.commands import bench_cmd
 from prago_cli.synth.graphs import SynthConfig, generate_graphs
 
@@ -70,6 +70,45 @@ def test_fixing_the_flipped_edges_recovers_the_truth(graph):
     assert res["oracle_drop30+irls"]["rot_mean_deg"] < 1e-3  # flipped edges left in with weight 1e-6
     # EIG-SE3 (not robust) is pulled away by the two flips; the bound is not
     assert res["raw+eig"]["rot_mean_deg"] > 1.0
+
+
+def _weak_camera_zero(graph):
+    """Camera 0 joined to the rest only by pairs with too few inliers for a ``prago run`` edge."""
+    edges = [dataclasses.replace(e, support={**e.support, "num_inliers": 5 if 0 in (e.i, e.j) else 100}) for e in graph.edges]
+    return dataclasses.replace(graph, edges=edges)
+
+
+def test_solid_parts_split_where_only_weak_edges_join(graph):
+    g = _weak_camera_zero(graph)
+    idx = np.array([[e.i, e.j] for e in g.edges])
+    ids = np.arange(len(g.edges))
+    parts = sorted(_solid_parts(g, ids, idx, len(g.cameras)))
+    assert parts == [[0], list(range(1, len(g.cameras)))]
+    # a file without inlier counts says nothing about weak edges: one part
+    bare = dataclasses.replace(g, edges=[dataclasses.replace(e, support={}) for e in g.edges])
+    assert len(_solid_parts(bare, ids, idx, len(g.cameras))) == 1
+
+
+def test_the_averaging_network_places_weakly_joined_parts_as_in_prago_run(graph):
+    from prago_cli.geometry.rotations import quat_to_matrix
+    from prago_cli.networks.apply import rago_rotations
+    from prago_cli.networks.inputs import graph_from_poser
+    from prago_cli.networks.weights import load_modules
+    from prago_cli.rotation_averaging import arrange_parts
+
+    nets = load_modules(None)
+    g, _, _ = graph_from_poser(_with_errors(graph, lambda k: 3.0), "feature_5pt")
+    n, idx = len(graph.cameras), g.pair_index.astype(np.int64)
+    rel = quat_to_matrix(g.pair_pose[:, :4].astype(np.float64))
+    w = np.full(len(idx), 50.0)
+    feat = g.pair_feat
+    parts = [[0], list(range(1, n))]
+    got = _average("rago", n, idx, rel, w, feat, nets["rago"], 4, parts)
+    init = _average("irls", n, idx, rel, w, feat)
+    want = arrange_parts(init, rago_rotations(nets["rago"], n, idx, rel, feat, init, 4), parts)
+    assert np.allclose(got, want, atol=1e-12)
+    for i in parts[1]:  # IRLS's rotations within the big part
+        assert np.allclose(got[i] @ got[1].T, init[i] @ init[1].T, atol=1e-12)
 
 
 def test_cli_json_has_every_pipeline_and_the_edge_statistics(tmp_path):

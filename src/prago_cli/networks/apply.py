@@ -29,6 +29,10 @@ class NetworksConfig:
     # this much more of the image matches (1 %: a few matches out of thousands is noise, measured on
     # strecha_fountain subsets)
     margin: float = 1.01
+    # where only attach-tier pairs (under TwoViewConfig.min_inliers inliers) hold parts of a component
+    # together, the averaging network places the parts and IRLS keeps the rotations within each part (the
+    # image matches cannot judge between the parts; measured on the TUM subsets and the synthetic bench)
+    arrange_parts: bool = True
 
 
 class inference:

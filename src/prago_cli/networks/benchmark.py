@@ -5,7 +5,9 @@ refinement network trained alone go through each rotation averager (EIG-SE3 on r
 GLOMAP's averager, the RAGO-style network trained alone), then BATA on the same pairs' translation
 directions with those rotations; ``prago`` is the jointly trained pair of networks. The averaging network
 starts from IRLS and, as in ``prago run``, its rotations are kept only when they explain 1 % more than
-IRLS's (here: support-weighted edges within 5 degrees; ``prago run`` counts explained image matches);
+IRLS's (here: support-weighted edges within 5 degrees; ``prago run`` counts explained image matches),
+except where only weak edges (fewer 5-point inliers than a ``prago run`` edge needs) join parts of the
+graph: there the network places the parts and IRLS keeps the rotations within each part;
 ``prago_unguarded`` always takes the network's rotations. Errors per graph
 are ``prago eval``'s: rotation error after the robust global rotation alignment, camera-centre error
 after a positive-scale Sim(3) alignment in ground-truth metres, cameras outside the largest connected
@@ -47,7 +49,8 @@ def _run_net(module, arrays) -> np.ndarray:
     return pose.astype(np.float64)
 
 
-def _average(method: str, n: int, idx: np.ndarray, rel: np.ndarray, w: np.ndarray, feat: np.ndarray, rago=None, iterations: int = 8):
+def _average(method: str, n: int, idx: np.ndarray, rel: np.ndarray, w: np.ndarray, feat: np.ndarray, rago=None, iterations: int = 8,
+             parts: list[list[int]] | None = None):
     from prago_cli.eig_se3 import eig_rotations
     from prago_cli.networks.apply import rago_rotations
     from prago_cli.rotation_averaging import glomap_rotation_averaging
@@ -64,11 +67,14 @@ def _average(method: str, n: int, idx: np.ndarray, rel: np.ndarray, w: np.ndarra
         R = rago_rotations(rago, n, idx, rel, feat, init, iterations)
         if method == "rago_unguarded":
             return R
+        from prago_cli.networks.apply import NetworksConfig
+        from prago_cli.rotation_averaging import arrange_parts, consensus_score
+
+        if parts is not None and len(parts) > 1 and NetworksConfig().arrange_parts:
+            # as in prago run: parts that only weak pairs join are placed by the network, IRLS inside them
+            return arrange_parts(init, R, parts)
         # as in prago run: the network's rotations replace IRLS's only when they explain clearly more
         # (here, with no image matches: the support-weighted edges explained within 5 degrees)
-        from prago_cli.networks.apply import NetworksConfig
-        from prago_cli.rotation_averaging import consensus_score
-
         margin = NetworksConfig().margin
         return R if consensus_score(R, idx, rel, w) > margin * consensus_score(init, idx, rel, w) else init
     raise ValueError(method)
@@ -79,6 +85,18 @@ def _irls(n, idx, rel, w):
 
     pose = np.c_[canonical_quat(matrix_to_quat(rel)), np.zeros((len(rel), 3))]
     return irls_start(n, idx, pose, w)
+
+
+def _solid_parts(graph, edge_ids: np.ndarray, idx: np.ndarray, n: int) -> list[list[int]]:
+    """Parts of the component that edges with enough 5-point inliers to be a view-graph edge in ``prago run``
+    (``TwoViewConfig.min_inliers``) hold together; in ``prago run`` the weaker pairs are the attach tier.
+    An edge whose file gives no inlier count counts as solid (nothing says it is weak)."""
+    from prago_cli.two_view import TwoViewConfig
+
+    need = TwoViewConfig().min_inliers
+    solid = [tuple(map(int, e)) for e, k in zip(idx, edge_ids)
+             if graph.edges[int(k)].support.get("num_inliers", need) >= need]
+    return _components(n, solid)
 
 
 def bench_graph(graph, nets: dict, iterations: int = 8, oracles: bool = False) -> dict:
@@ -110,6 +128,7 @@ def bench_graph(graph, nets: dict, iterations: int = 8, oracles: bool = False) -
     idx = np.array([[local[int(g.pair_index[k, 0])], local[int(g.pair_index[k, 1])]] for k in sel]).reshape(-1, 2)
     w = np.expm1(g.pair_feat[sel, 0].astype(np.float64) * 5.0) + 1.0
     feat = g.pair_feat[sel]
+    parts = _solid_parts(graph, used[sel], idx, len(comp))
 
     def positions(R: np.ndarray, pose: np.ndarray, w_run: np.ndarray) -> np.ndarray:
         v = edge_directions(R, idx, pose[sel, 4:7])
@@ -139,7 +158,7 @@ def bench_graph(graph, nets: dict, iterations: int = 8, oracles: bool = False) -
         if len(comp) < 2:
             out["pipelines"][name] = evaluate(gt, {}, names)
             continue
-        R = _average(method, len(comp), idx, rel, w_run, feat, rago, iterations)
+        R = _average(method, len(comp), idx, rel, w_run, feat, rago, iterations, parts)
         C = positions(R, pose, w_run)
         pred = {str(c): Rigid3(R[k], -R[k] @ C[k]) for c, k in local.items()}
         out["pipelines"][name] = evaluate(gt, pred, names)
