@@ -67,10 +67,9 @@ class _Timer:
         return _Ctx()
 
 
-def _rough_images(component: list[int], solid_edges: list[tuple[int, int]]) -> list[int]:
-    """Images outside the largest part of the component that solid (non-attach) edges hold together."""
-    parts = sorted(_components_of(component, solid_edges), key=lambda c: (-len(c), c[0]))
-    return sorted(k for c in parts[1:] for k in c)
+def _solid_parts(component: list[int], edges: list[tuple[int, int]], attach: set[tuple[int, int]]) -> list[list[int]]:
+    """Parts of the component that solid (non-attach) edges hold together, largest first."""
+    return sorted(_components_of(component, [e for e in edges if e not in attach]), key=lambda c: (-len(c), c[0]))
 
 
 def _components_of(nodes: list[int], edges: list[tuple[int, int]]) -> list[list[int]]:
@@ -189,6 +188,8 @@ def reconstruct_component(
     idx, R_rel, t_rel, w = edge_arrays(component, ra_edges, pairs)
     network_rotations: dict | None = None
     attach = set(attach_edges)
+    # parts of the component that only attach-tier pairs (too few inliers for an edge) hold together
+    parts = _solid_parts(component, graph_edges, attach)
     with timer.stage("rotation_averaging"):
         score = _matches_explained_score(component, matches, normalised, cameras, cfg)
         classical = cfg.rotation if cfg.rotation.method != "prago" else dataclasses.replace(cfg.rotation, method="irls")
@@ -203,8 +204,6 @@ def reconstruct_component(
             iterations = cfg.networks.rago_iterations or trained_rago_iterations(nets)
             R_net = rago_rotations(nets["rago"], n, idx, R_rel, support, R_abs, iterations)
             s_net, s_irls = score(R_net), score(R_abs)
-            # parts of the component that only attach-tier pairs (too few inliers for an edge) hold together
-            parts = _components_of(component, [e for e in graph_edges if e not in attach])
             if len(parts) > 1 and cfg.networks.arrange_parts:
                 # between such parts the image matches cannot judge (the score counts a handful either
                 # way): the network places the parts, IRLS keeps the rotations within each part
@@ -274,7 +273,7 @@ def reconstruct_component(
         "num_translation_edges": int(len(t_idx)),
         "weakly_constrained_images": [component[k] for k in weakly_constrained(n, t_idx)],
         "positioned_with_points": positioned_with_points,
-        "roughly_registered_images": _rough_images(component, [e for e in graph_edges if e not in attach]),
+        "roughly_registered_images": sorted(k for part in parts[1:] for k in part),  # outside the largest part
         "num_tracks": num_tracks,
         "num_ambiguous_tracks": int(ambiguous),
         "num_points3D": int(len(xyz)),
