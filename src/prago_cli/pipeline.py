@@ -204,11 +204,11 @@ def reconstruct_component(
             iterations = cfg.networks.rago_iterations or trained_rago_iterations(nets)
             R_net = rago_rotations(nets["rago"], n, idx, R_rel, support, R_abs, iterations)
             s_net, s_irls = score(R_net), score(R_abs)
-            if len(parts) > 1 and cfg.networks.arrange_parts:
+            if len(parts) > 1 and cfg.networks.arrange_parts and np.isfinite(R_net).all():
                 # between such parts the image matches cannot judge (the score counts a handful either
                 # way): the network places the parts, IRLS keeps the rotations within each part
                 R_abs = arrange_parts(R_abs, R_net, [[local[g] for g in part] for part in parts])
-                network_rotations = {"used": True, "rule": "parts", "parts": len(parts)}
+                network_rotations = {"used": True, "rule": "parts", "parts": len(parts), "matches_explained_parts": score(R_abs)}
             else:
                 # the network's rotations replace IRLS's only when they explain clearly more putative matches
                 # (the score that already chooses between IRLS's hypotheses; cfg.networks.margin): a learned
