@@ -53,7 +53,7 @@ def cli_run(argv: list[str], out: Path) -> dict:
                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
         _, status, usage = os.wait4(proc.pid, 0)
         wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
+    proc.returncode = os.waitstatus_to_exitcode(status)  # reaped by wait4 (for its rusage): tell Popen
     if proc.returncode != 0:
         lines = log.read_text(errors="replace").strip().splitlines() or ["failed"]
         raise SystemExit(f"bench: prago run failed (exit {proc.returncode}): {lines[-1]}")

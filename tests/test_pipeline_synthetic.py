@@ -41,13 +41,13 @@ def inputs():
     return scene, sf, boxes, matches, pairs, normalised
 
 
-def _run(inputs, cfg: RunConfig, component=None, edges=None):
+def _run(inputs, cfg: RunConfig, component=None, edges=None, attach=(), nets=None):
     scene, sf, _, matches, pairs, normalised = inputs
     graph = build_view_graph(scene.n_cams, pairs, cfg.view_graph)
     component = component or graph.components[0]
     edges = edges if edges is not None else graph.edges
     timer = _Timer(None)
-    model = reconstruct_component(component, edges, [], pairs, matches, scene.cameras, sf.features, normalised, cfg, timer)
+    model = reconstruct_component(component, edges, list(attach), pairs, matches, scene.cameras, sf.features, normalised, cfg, timer, nets)
     return model, timer, graph
 
 
@@ -167,27 +167,19 @@ def test_two_image_component(inputs):
 def test_parts_held_by_attach_pairs_are_placed_by_the_averaging_network(inputs):
     """Two halves of the scene joined only by attach-tier pairs: the averaging network places the halves and
     IRLS's rotations stay within each half; with ``arrange_parts`` off the matches-explained guard decides."""
-    from pathlib import Path
-
     from prago_cli.networks.weights import load_modules
 
-    scene, sf, _, matches, pairs, normalised = inputs
-    nets = load_modules(Path(__file__).resolve().parents[1] / "weights")
+    scene, _, _, _, pairs, _ = inputs
+    nets = load_modules(None)
     cfg = RunConfig().replace(rotation={"method": "prago"})
     graph = build_view_graph(scene.n_cams, pairs, cfg.view_graph)
-    component = graph.components[0]
-    assert component == list(range(8))
+    assert graph.components[0] == list(range(8))
     halves = (set(range(4)), set(range(4, 8)))
     cut = [e for e in graph.edges if (e[0] in halves[0]) != (e[1] in halves[0])]
     assert cut and len(cut) < len(graph.edges)
 
-    def run(c):
-        return reconstruct_component(component, graph.edges, cut, pairs, matches, scene.cameras, sf.features, normalised, c,
-                                     _Timer(None), nets)
-
-    irls = reconstruct_component(component, graph.edges, cut, pairs, matches, scene.cameras, sf.features, normalised,
-                                 RunConfig().replace(rotation={"method": "irls"}), _Timer(None))
-    model = run(cfg)
+    irls, _, _ = _run(inputs, RunConfig().replace(rotation={"method": "irls"}), attach=cut)
+    model, _, _ = _run(inputs, cfg, attach=cut, nets=nets)
     assert model.stats["rotation_network"]["rule"] == "parts" and model.stats["rotation_network"]["parts"] == 2
     R = {k: model.cam_from_world[k].R for k in model.image_ids}
     R_irls = {k: irls.cam_from_world[k].R for k in irls.image_ids}
@@ -197,5 +189,5 @@ def test_parts_held_by_attach_pairs_are_placed_by_the_averaging_network(inputs):
                 assert np.allclose(R[j] @ R[i].T, R_irls[j] @ R_irls[i].T, atol=1e-9)
     rot, _, _ = _pose_errors(scene, model)
     assert np.max(rot) < 5.0  # the network's arrangement of two good halves is a good one
-    guarded = run(cfg.replace(networks={"arrange_parts": False}))
+    guarded, _, _ = _run(inputs, cfg.replace(networks={"arrange_parts": False}), attach=cut, nets=nets)
     assert guarded.stats["rotation_network"]["rule"] == "matches"

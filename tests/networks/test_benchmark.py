@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from prago_cli.errors import EXIT_INPUT
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.io.posernet_json import write_posernet_json
-from prago_cli.networks.benchmark import ORACLE_PIPELINES, PIPELINES, _average, _solid_parts, bench_graph
+from prago_cli.networks.benchmark import ORACLE_PIPELINES, PIPELINES, _average, _parts_by_inliers, bench_graph
 from prago_cli.networks.commands import bench_cmd
 from prago_cli.synth.graphs import SynthConfig, generate_graphs
 
@@ -78,15 +78,15 @@ def _weak_camera_zero(graph):
     return dataclasses.replace(graph, edges=edges)
 
 
-def test_solid_parts_split_where_only_weak_edges_join(graph):
+def test_parts_by_inliers_split_where_only_weak_edges_join(graph):
     g = _weak_camera_zero(graph)
     idx = np.array([[e.i, e.j] for e in g.edges])
     ids = np.arange(len(g.edges))
-    parts = sorted(_solid_parts(g, ids, idx, len(g.cameras)))
+    parts = sorted(_parts_by_inliers(g, ids, idx, len(g.cameras)))
     assert parts == [[0], list(range(1, len(g.cameras)))]
     # a file without inlier counts says nothing about weak edges: one part
     bare = dataclasses.replace(g, edges=[dataclasses.replace(e, support={}) for e in g.edges])
-    assert len(_solid_parts(bare, ids, idx, len(g.cameras))) == 1
+    assert len(_parts_by_inliers(bare, ids, idx, len(g.cameras))) == 1
 
 
 def test_the_averaging_network_places_weakly_joined_parts_as_in_prago_run(graph):

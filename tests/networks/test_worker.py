@@ -3,6 +3,7 @@ through it (a fresh process, where torch is not imported) writes the same model 
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import subprocess
@@ -53,8 +54,6 @@ def test_worker_runs_single_threaded_without_backend_scan(worker):
     for setting in (b"OMP_NUM_THREADS=1", b"OPENBLAS_NUM_THREADS=1", b"MKL_NUM_THREADS=1", b"TORCH_DEVICE_BACKEND_AUTOLOAD=0"):
         assert setting in environ
     worker.result()
-    import gc
-
     assert gc.isenabled()  # the child turned its collector off for the import only: this process's is untouched
 
 

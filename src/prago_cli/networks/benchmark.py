@@ -87,7 +87,7 @@ def _irls(n, idx, rel, w):
     return irls_start(n, idx, pose, w)
 
 
-def _solid_parts(graph, edge_ids: np.ndarray, idx: np.ndarray, n: int) -> list[list[int]]:
+def _parts_by_inliers(graph, edge_ids: np.ndarray, idx: np.ndarray, n: int) -> list[list[int]]:
     """Parts of the component that edges with enough 5-point inliers to be a view-graph edge in ``prago run``
     (``TwoViewConfig.min_inliers``) hold together; in ``prago run`` the weaker pairs are the attach tier.
     An edge whose file gives no inlier count counts as solid (nothing says it is weak)."""
@@ -128,7 +128,7 @@ def bench_graph(graph, nets: dict, iterations: int = 8, oracles: bool = False) -
     idx = np.array([[local[int(g.pair_index[k, 0])], local[int(g.pair_index[k, 1])]] for k in sel]).reshape(-1, 2)
     w = np.expm1(g.pair_feat[sel, 0].astype(np.float64) * 5.0) + 1.0
     feat = g.pair_feat[sel]
-    parts = _solid_parts(graph, used[sel], idx, len(comp))
+    parts = _parts_by_inliers(graph, used[sel], idx, len(comp))
 
     def positions(R: np.ndarray, pose: np.ndarray, w_run: np.ndarray) -> np.ndarray:
         v = edge_directions(R, idx, pose[sel, 4:7])
