@@ -166,3 +166,26 @@ def test_arrange_parts_keeps_each_part_and_takes_the_arrangement(rng):
     # one part holding every camera: the inside solution itself, in the arrangement's frame
     whole = arrange_parts(inside[:3], arrangement[:3], [[0, 1, 2]])
     assert np.allclose(whole[1] @ whole[0].T, inside[1] @ inside[0].T, atol=1e-12)
+
+
+def test_the_averaging_network_starts_in_its_training_gauge(rng):
+    """The averaging network reads orientations in the frame it is started in (prago_cli.networks.rago),
+    so ``prago run``'s start (``average_rotations``) and training's (``irls_start``) must fix the same
+    gauge: the camera of largest support-weighted degree is the identity, with noisy, weighted edges."""
+    from prago_cli.geometry.rotations import canonical_quat, matrix_to_quat
+    from prago_cli.networks.data import irls_start
+
+    n = 8
+    R = random_rotation(rng, n)
+    edges = _graph(rng, n, 0.4)
+    rel = _perturb(rng, _relative(R, edges), 3.0)
+    w = rng.uniform(10, 200, len(edges))
+    degree = np.bincount(edges.ravel(), weights=np.r_[w, w], minlength=n)
+    ref = int(np.argmax(degree))
+    assert ref != int(np.argmax(np.bincount(edges.ravel(), minlength=n)))  # the weights decide here
+    run = average_rotations(n, edges, rel, w, RotationAveragingConfig(method="irls"), seed=0)
+    pose = np.c_[canonical_quat(matrix_to_quat(rel)), np.zeros((len(rel), 3))]
+    train = irls_start(n, edges, pose, w)
+    for start in (run, train):
+        assert np.abs(start[ref] - np.eye(3)).max() < 1e-9
+    assert align_rotations(run, train).max() < 1e-3

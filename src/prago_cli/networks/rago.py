@@ -2,8 +2,21 @@
 
 Convention: node states are ``cam_from_world`` rotations ``R_i``; a directed edge ``(i, j)`` carries
 ``R_ij``, the rotation of ``cam_j_from_cam_i`` (``R_ij = R_j R_i^T``), and both directions are present
-(``(j, i)`` with ``R_ij^T``). The gauge is a right multiplication ``R_i -> R_i G``, so node updates
-multiply on the right and the loss only looks at relative rotations.
+(``(j, i)`` with ``R_ij^T``). The gauge is a right multiplication ``R_i -> R_i G``; the loss only looks at
+relative rotations, but the network is *not* gauge-equivariant: its node inputs hold the entries of
+``R_i`` and the node costs' entries, and its updates multiply on the right. It therefore reads each
+camera's orientation in the frame it is started in and learns what orientations are usual there. The
+start must always be in the same frame as in training: IRLS's, where the best-connected camera (by
+support-weighted degree) is the identity, both in :func:`prago_cli.networks.data.irls_start` and in
+``prago run`` (``tests/test_rotation_averaging.py`` pins that both fix this gauge). Started in another
+frame it averages worse (150 held-out synthetic graphs, ``rago_separate``: median per-graph error 8.1
+degrees from IRLS's frame, 19.1 from a rotated one). In that frame, handheld cameras are upright and
+the network uses it: on TUM subset g008 it places two parts that only wrong pairs join 17 degrees off
+where IRLS ends 65 degrees off. A gauge-equivariant variant (left updates in the camera frame; node
+inputs the residuals ``E_ij R_i R_j^T - I`` and the orientations relative to the best-connected camera)
+trained with the same config averaged better on the synthetic graphs (prago 6.16 vs 6.24 degrees,
+raw+rago 5.89 vs 6.55, paper regime) but lost that real-data gain (g008 62.5 degrees) and the clean
+regime's median (0.79 vs 0.78): not shipped.
 
 Each edge also carries a *rectified* relative rotation ``E_ij`` (initialised to the observation), so
 the cost graph of an iteration is:
