@@ -12,9 +12,11 @@
    the pipeline's imports; what it costs the run shows in the wall time).
 2. **A large graph**: ``--cameras`` cameras on a circle looking inwards, every camera paired with its 20
    nearest neighbours, ten matched detections per pair, noisy relative poses; the refinement module
-   and the averaging module (as many iterations as it was trained for) run on it (one thread, as in ``prago run``). Reported: sizes,
-   time, and the rotation error of the averaged rotations against the truth (a sanity check that the
-   outputs are usable, not an accuracy benchmark).
+   and the averaging module (as many iterations as it was trained for) run on it (one thread, as in ``prago run``),
+   started as ``prago run`` starts it, from robust IRLS on the same edges. Reported: sizes, time, and the
+   rotation error against the truth of IRLS's rotations and of the network's (a sanity check that the outputs
+   are usable, not an accuracy benchmark: ``prago run`` takes the network's rotations only where they
+   explain more image matches, or its placement of parts that only weak pairs join).
 
 Needs nothing outside the repository (the weights in ``weights/`` or ``--weights``).
 """
@@ -135,7 +137,14 @@ def large_graph(n: int, weights: Path | None, seed: int = 0) -> dict:
         ei = torch.from_numpy(np.r_[idx, idx[:, ::-1]].astype(np.int64))
         er = f32(np.r_[rel, np.swapaxes(rel, 1, 2)])
         ef = f32(np.r_[inputs[3].numpy(), inputs[3].numpy()])
-        init = np.array([noisy(Rk, 10.0) for Rk in R])
+        # started as prago run starts it: from robust IRLS on the same edges, in IRLS's gauge (the network
+        # reads orientations in that frame; see prago_cli.networks.rago)
+        from prago_cli.rotation_averaging import RotationAveragingConfig, average_rotations
+
+        t0 = time.perf_counter()
+        init = average_rotations(n, idx, rel, np.expm1(inputs[3].numpy()[:, 0].astype(np.float64) * 5.0) + 1.0,
+                                 RotationAveragingConfig(method="irls"))
+        t_irls = time.perf_counter() - t0
         t0 = time.perf_counter()
         iters = trained_rago_iterations(nets)
         nodes, _ = nets["rago"](ei, er, ef, f32(init), iters)
@@ -149,7 +158,7 @@ def large_graph(n: int, weights: Path | None, seed: int = 0) -> dict:
         return np.degrees(angle_between(Rs @ G, R))
 
     err, err0 = aligned_error(Rout), aligned_error(init)
-    return {"cameras": n, "pairs": P, "detection_pairs": int(P * m_per), "refine_s": t_ref, "rago_s": t_rago, "rago_iterations": iters,
+    return {"cameras": n, "pairs": P, "detection_pairs": int(P * m_per), "refine_s": t_ref, "irls_s": t_irls, "rago_s": t_rago, "rago_iterations": iters,
             "refined_finite": bool(torch.isfinite(refined).all()), "rotation_error_init_median_deg": float(np.median(err0)),
             "rotation_error_out_median_deg": float(np.median(err))}
 
@@ -178,7 +187,7 @@ def main() -> None:
     print(f"\n## a {g['cameras']}-camera graph through the networks\n")
     print(f"{g['pairs']} pairs, {g['detection_pairs']} detection pairs: refinement {g['refine_s']:.2f} s, "
           f"{g['rago_iterations']} averaging iterations {g['rago_s']:.2f} s; outputs finite: {g['refined_finite']}; "
-          f"median rotation error {g['rotation_error_init_median_deg']:.1f}° at the start, {g['rotation_error_out_median_deg']:.1f}° after")
+          f"median rotation error {g['rotation_error_init_median_deg']:.2f}° from IRLS ({g['irls_s']:.2f} s), {g['rotation_error_out_median_deg']:.2f}° after the network")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
 
