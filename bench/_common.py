@@ -96,6 +96,44 @@ def run_worker(args: list[str], timeout: float = 900.0) -> dict:
     return out
 
 
+def cli_run(argv: list[str], out: Path, check: bool = True) -> dict:
+    """``prago run ... -o OUT`` exactly as a user starts it (``python -m prago_cli``, a fresh process, nothing
+    of the bench inside it): wall time seen from outside, CPU time of the process and of the children it
+    waited for (the networks' worker), and from ``OUT/prago_run.json`` the stage timings, the peak memory
+    (the process's after each stage, the worker's), the networks used and the registered images.
+
+    A failed run exits the bench (``check``) or returns ``{"error": last stderr line, "exit_code", "wall_s"}``.
+    """
+    import shutil
+
+    shutil.rmtree(out, ignore_errors=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log = out.with_suffix(".stderr")
+    with open(log, "wb") as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "prago_cli", "run", *argv, "-o", str(out), "-q"],
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)  # reaped by wait4 (for its rusage): tell Popen
+    if proc.returncode != 0:
+        lines = log.read_text(errors="replace").strip().splitlines() or ["failed"]
+        if check:
+            raise SystemExit(f"bench: prago run failed (exit {proc.returncode}): {lines[-1]}")
+        return {"error": lines[-1], "exit_code": proc.returncode, "wall_s": wall}
+    report = json.loads((out / "prago_run.json").read_text())
+    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "timings": report["timings_s"],
+            "peak_rss_mb": report["stats"].get("peak_rss_mb", {}), "networks": report["stats"].get("networks"),
+            "num_registered": report["num_registered"]}
+
+
+def peak_total(run: dict) -> float:
+    """Peak memory of a :func:`cli_run` run (MB): the process's and the networks' worker's, each its own peak
+    (together an upper bound of what both held at once)."""
+    mem = run.get("peak_rss_mb", {})
+    return max(mem.get("process_after_stage", {}).values(), default=0.0) + (mem.get("networks_worker") or 0.0)
+
+
 def link_subset(src_images: Path, names: list[str], dst: Path) -> Path:
     dst.mkdir(parents=True, exist_ok=True)
     for n in names:

@@ -7,8 +7,8 @@
 For every data set, each detect variant is run once over all its images (in this process, one worker,
 so the time per image is the single-process cost; boxes cached in the work folder with their timing).
 Then, for every subset of ``subsets.json`` (the first ``--limit``), ``prago run`` is run in a fresh
-process (``bench/_worker.py``, known PINHOLE intrinsics of gt/) with each variant's boxes, and scored
-with ``prago eval``'s metrics. The table: median over subsets of the per-subset mean rotation error,
+process (the real command line, ``python -m prago_cli run``, known PINHOLE intrinsics of gt/) with each
+variant's boxes, and scored with ``prago eval``'s metrics. The table: median over subsets of the per-subset mean rotation error,
 % of subsets below 5 degrees, registration rate (subsets with all 8 images registered), median of the
 per-subset mean position error, detect time per image, mean ``prago run`` process wall time.
 
@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, fmt, gt_intrinsics, link_subset, require_shared_data, run_worker  # noqa: E402
+from _common import ROOT, cli_run, fmt, gt_intrinsics, link_subset, require_shared_data  # noqa: E402
 
 from prago_cli.detect import DetectConfig, detect_boxes  # noqa: E402
 from prago_cli.evaluation import evaluate, evaluate_model_dir, load_poses, summarize  # noqa: E402
@@ -102,7 +102,7 @@ def bench_set(dataset: Path, workdir: Path, limit: int | None, variants: list[st
         images = link_subset(dataset / "images", names, base / "images")
         for v in variants:
             out = base / v
-            r = run_worker(["prago", str(images), str(boxes[v][0]), str(out), "--camera-model", model, "--camera-params", params_s])
+            r = cli_run([str(images), str(boxes[v][0]), "--camera-model", model, "--camera-params", params_s], out, check=False)
             runs[v].append(r)
             rows[v].append(score(dataset / "gt", out, names, "error" not in r))
         line = "  ".join(f"{v} {rows[v][-1]['rot_mean_deg']:.3f}" for v in variants)

@@ -33,35 +33,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT  # noqa: E402
+from _common import ROOT, cli_run  # noqa: E402
 
 EXAMPLE = ROOT / "examples" / "tum_fr3_office"
 PARAMS = "535.4,539.2,320.1,247.6"
-
-
-def cli_run(argv: list[str], out: Path) -> dict:
-    """``prago run ... -o OUT`` exactly as a user starts it (``python -m prago_cli``, a fresh process, nothing
-    of the bench inside it): wall time seen from outside, CPU time of the process and of the children it
-    waited for (the networks' worker), and the stage timings from ``OUT/prago_run.json``."""
-    import os
-    import shutil
-    import subprocess
-
-    shutil.rmtree(out, ignore_errors=True)
-    log = out.with_suffix(".stderr")
-    with open(log, "wb") as err:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "prago_cli", "run", *argv, "-o", str(out), "-q"],
-                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
-        _, status, usage = os.wait4(proc.pid, 0)
-        wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)  # reaped by wait4 (for its rusage): tell Popen
-    if proc.returncode != 0:
-        lines = log.read_text(errors="replace").strip().splitlines() or ["failed"]
-        raise SystemExit(f"bench: prago run failed (exit {proc.returncode}): {lines[-1]}")
-    report = json.loads((out / "prago_run.json").read_text())
-    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "timings": report["timings_s"],
-            "networks": report["stats"].get("networks")}
 
 
 def example_runs(repeats: int, weights: Path | None, workdir: Path) -> dict:

@@ -7,7 +7,8 @@ COLMAP's global SfM (GLOMAP, ``pycolmap.global_mapping``) on the same images and
 
 For every subset of ``subsets.json``: ``prago run`` (the initialisation, with the PRAGO networks when the
 weights load), the classical path (``--no-refine --rotation-averaging irls``) and ``prago run --bundle-adjust``,
-each in a fresh process (wall time, per-stage time and peak memory), and GLOMAP without and with its
+each the real command line in a fresh process (``python -m prago_cli run``; wall time from outside, per-stage
+time and peak memory from its ``prago_run.json``), and GLOMAP without and with its
 bundle adjustment (measured here, cached in the work folder; ``subsets.json``'s own record is printed
 too). Every output is scored with ``prago eval``'s metrics; the table is the paper's form: median over
 subsets of the per-subset mean rotation error, the share of subsets below 3/5/10/30/45 degrees, the
@@ -23,7 +24,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, fmt, gt_intrinsics, link_subset, require_shared_data, run_worker  # noqa: E402
+from _common import ROOT, cli_run, fmt, gt_intrinsics, link_subset, peak_total, require_shared_data, run_worker  # noqa: E402
 
 from prago_cli.evaluation import evaluate_model_dir, find_models, load_poses, summarize  # noqa: E402
 
@@ -56,7 +57,7 @@ def bench_set(dataset: Path, workdir: Path, limit: int | None, glomap: bool, pip
         for label in pipelines:
             extra = PRAGO_FLAGS[label] + (["--weights", str(weights)] if weights else [])
             out = base / label.replace("+", "_").replace(" ", "_")
-            r = run_worker(["prago", str(images), str(dataset / "boxes.json"), str(out), "--camera-model", model, "--camera-params", params_s, *extra])
+            r = cli_run([str(images), str(dataset / "boxes.json"), "--camera-model", model, "--camera-params", params_s, *extra], out, check=False)
             runs[label].append(r)
             rows[label].append(evaluate_output(dataset / "gt", out, names) if "error" not in r else evaluate_output(dataset / "gt", base / "missing", names))
         if glomap:
@@ -104,28 +105,29 @@ def print_tables(name: str, res: dict) -> dict:
                 print(f"| {label} | {100 * sum(rec[key][g]['n_registered'] == 8 for g in res['subsets']) / len(vals):.0f} % | "
                       f"{statistics.median(vals):.3f} | | {below5:.0f} % | | | | | | | | |")
     # prago per-stage timings and memory
-    print(f"\n{name}: prago per stage, mean / max over subsets (seconds; peak RSS in MB over the run)\n")
+    print(f"\n{name}: prago per stage, mean / max over subsets (seconds; peak RSS in MB: the process's after "
+          "each stage, and in all with the networks' worker)\n")
     for p in PRAGO_FLAGS:
         runs = [r for r in res["runs"][p] if "timings" in r]
         if not runs:
             continue
         stages = [k for k in runs[0]["timings"] if k != "total"]
-        print(f"| {p} | " + " | ".join(stages) + " | pipeline total | imports | process wall | peak RSS |")
+        print(f"| {p} | " + " | ".join(stages) + " | pipeline total | outside the pipeline | process wall | peak RSS |")
         print("|" + "---|" * (len(stages) + 5))
         cells = []
         for st in stages:
             v = [r["timings"].get(st, 0.0) for r in runs]
             cells.append(f"{statistics.mean(v):.2f} / {max(v):.2f}")
         tot = [r["timings"]["total"] for r in runs]
-        imp = [r["imports_s"] for r in runs]
+        imp = [r["wall_s"] - r["timings"]["total"] for r in runs]  # start-up, imports, writing the model
         wall = [r["wall_s"] for r in runs]
-        peak = [max(r["peak_rss_mb"].values()) for r in runs]
+        peak = [peak_total(r) for r in runs]
         print(f"| time | " + " | ".join(cells) + f" | {statistics.mean(tot):.2f} / {max(tot):.2f} | {statistics.mean(imp):.2f} | "
               f"{statistics.mean(wall):.2f} / {max(wall):.2f} | {max(peak):.0f} MB |")
         mem = []
         for st in stages:
-            v = [r["peak_rss_mb"].get(st, 0.0) for r in runs]
-            mem.append(f"{max(v):.0f}")
+            v = [r["peak_rss_mb"].get("process_after_stage", {}).get(st, 0.0) for r in runs]
+            mem.append(f"{max(v):.0f}" if max(v) > 0 else "-")  # "-": the stage did not run
         print("| peak RSS (MB) | " + " | ".join(mem) + " | | | | |\n")
     return out
 

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, SHARED_DATA, gt_intrinsics, run_worker  # noqa: E402
+from _common import ROOT, SHARED_DATA, cli_run, gt_intrinsics, peak_total  # noqa: E402
 
 
 def make_thirty(dst: Path) -> tuple[Path, Path, Path]:
@@ -67,17 +67,17 @@ def make_thirty(dst: Path) -> tuple[Path, Path, Path]:
     return images, dst / "boxes.json", dst / "cameras.json"
 
 
-def measure(label: str, args: list[str], repeat: int, stages: list[str]) -> dict:
-    runs = [run_worker(args) for _ in range(repeat)]
+def measure(label: str, args: list[str], out: Path, repeat: int, stages: list[str]) -> dict:
+    runs = [cli_run(args, out, check=False) for _ in range(repeat)]
     ok = [r for r in runs if "timings" in r]
     if not ok:
         print(f"| {label} | failed: {runs[0].get('error')} |")
         return {}
     wall = [r["wall_s"] for r in ok]
-    peak = max(max(r["peak_rss_mb"].values()) for r in ok)
+    peak = max(peak_total(r) for r in ok)
     cells = " | ".join(f"{statistics.median([r['timings'].get(s, 0.0) for r in ok]):.2f}" for s in stages)
     print(f"| {label} | {ok[0]['num_registered']} | {statistics.median(wall):.2f} (min {min(wall):.2f}) | "
-          f"{statistics.median([r['imports_s'] for r in ok]):.2f} | {cells} | {peak:.0f} |")
+          f"{statistics.median([r['wall_s'] - r['timings']['total'] for r in ok]):.2f} | {cells} | {peak:.0f} |")
     return {"wall_s": wall, "stages": stages, "runs": ok, "peak_rss_mb": peak}
 
 
@@ -94,14 +94,14 @@ def main() -> None:
     stages = ["inputs", "features", "matching", "two_view", "view_graph", "refinement", "rotation_averaging", "translation_averaging", "triangulation"]
     if args.bundle_adjust:
         stages.append("bundle_adjustment")
-    print("| run | registered | wall | imports | " + " | ".join(stages) + " | peak RSS |")
+    print("| run | registered | wall | outside the pipeline | " + " | ".join(stages) + " | peak RSS |")
     print("|" + "---|" * (len(stages) + 5))
-    measure("8 images 640x480", ["prago", str(ex / "images"), str(ex / "boxes.json"), str(args.workdir / "out8"),
-                                 "--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6", *extra], args.repeat, stages)
+    measure("8 images 640x480", [str(ex / "images"), str(ex / "boxes.json"), "--camera-model", "PINHOLE",
+                                 "--camera-params", "535.4,539.2,320.1,247.6", *extra], args.workdir / "out8", args.repeat, stages)
     made = make_thirty(args.workdir / "thirty")
     if made:
         images, boxes, cams = made
-        measure("30 images 640x480", ["prago", str(images), str(boxes), str(args.workdir / "out30"), "--cameras-file", str(cams), *extra], args.repeat, stages)
+        measure("30 images 640x480", [str(images), str(boxes), "--cameras-file", str(cams), *extra], args.workdir / "out30", args.repeat, stages)
 
 
 if __name__ == "__main__":

@@ -57,6 +57,14 @@ def test_run_writes_a_complete_model(example_run):
     assert on_disk["num_registered"] == 8
     assert set(on_disk["timings_s"]) >= {"features", "matching", "two_view", "rotation_averaging", "translation_averaging", "triangulation", "total"}
     assert on_disk["config"]["cameras"]["camera_model"] == "PINHOLE"
+    # peak memory: the process's after each timed stage (never decreasing: a peak so far), and the networks'
+    # worker's when they ran in one (None when they loaded in this process)
+    mem = on_disk["stats"]["peak_rss_mb"]
+    order = [k for k in on_disk["timings_s"] if k in mem["process_after_stage"]]
+    assert set(order) >= {"features", "matching", "two_view", "triangulation"}
+    peaks = [mem["process_after_stage"][k] for k in order]
+    assert peaks[0] > 50 and peaks == sorted(peaks)
+    assert mem["networks_worker"] is None or mem["networks_worker"] > 50
 
 
 def test_eval_scores_the_example(example_run):

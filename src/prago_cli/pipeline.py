@@ -10,6 +10,7 @@ Progress is reported through ``progress(stage, done, total)``; nothing here prin
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from pathlib import Path
 from typing import Callable
@@ -47,9 +48,20 @@ def versions() -> dict[str, str]:
     return out
 
 
+def _peak_rss_mb() -> float | None:
+    """This process's peak resident set size so far (MB), where the platform reports it."""
+    try:
+        import resource
+    except ImportError:  # not on POSIX
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024.0  # bytes on macOS, KiB on Linux
+
+
 class _Timer:
     def __init__(self, progress: Progress | None):
         self.timings: dict[str, float] = {}
+        self.peak_rss_mb: dict[str, float] = {}  # the process's peak so far, at the end of each stage
         self.progress = progress
 
     def stage(self, name: str):
@@ -63,6 +75,9 @@ class _Timer:
 
             def __exit__(self, *exc):
                 timer.timings[name] = timer.timings.get(name, 0.0) + time.perf_counter() - self.t0
+                peak = _peak_rss_mb()
+                if peak is not None:
+                    timer.peak_rss_mb[name] = peak
 
         return _Ctx()
 
@@ -393,6 +408,8 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
     timer.timings.setdefault("refinement", 0.0)
     counts["num_registered_images"] = int(sum(len(m.image_ids) for m in models))
     timer.timings["total"] = time.perf_counter() - t_start
+    counts["peak_rss_mb"] = {"process_after_stage": dict(timer.peak_rss_mb),
+                             "networks_worker": preload.peak_rss_mb() if preload is not None else None}
     if preload is not None:
         warnings += preload.notes  # e.g. the worker process failed and the networks ran here instead
     return RunResult(

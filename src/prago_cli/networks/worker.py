@@ -99,6 +99,10 @@ class ThreadLoader:
             raise self._error
         return self._nets
 
+    def peak_rss_mb(self) -> float | None:
+        """None: the networks load in this process (its own peak memory covers them)."""
+        return None
+
     def close(self) -> None:
         pass
 
@@ -195,6 +199,17 @@ class NetworkWorker:
         from prago_cli.networks.apply import run_module
 
         return run_module(self._local[name], *args)
+
+    def peak_rss_mb(self) -> float | None:
+        """The child's peak resident set size so far (MB; Linux ``VmHWM``), None where it cannot be read."""
+        try:
+            with open(f"/proc/{self._proc.pid}/status") as f:
+                for line in f:
+                    if line.startswith("VmHWM:"):
+                        return int(line.split()[1]) / 1024.0
+        except (OSError, ValueError):
+            pass
+        return None
 
     def close(self) -> None:
         """Stop the child now (it holds nothing worth a graceful exit, and may still be importing torch).
