@@ -409,7 +409,7 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
     counts["num_registered_images"] = int(sum(len(m.image_ids) for m in models))
     timer.timings["total"] = time.perf_counter() - t_start
     counts["peak_rss_mb"] = {"process_after_stage": dict(timer.peak_rss_mb),
-                             "networks_worker": preload.peak_rss_mb() if preload is not None else None}
+                             "networks_worker": preload.peak_rss_mb() if hasattr(preload, "peak_rss_mb") else None}
     if preload is not None:
         warnings += preload.notes  # e.g. the worker process failed and the networks ran here instead
     return RunResult(
