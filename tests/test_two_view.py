@@ -153,10 +153,12 @@ def test_status_few_matches_inside_boxes(noisy):
     outside = np.stack([distractors[0][:n], distractors[1][:n]], 1)
     inside_boxes = sf.gt_matches(0, 1)[:8]
     m = np.vstack([inside_boxes, outside])
-    g = _estimate(scene, sf, boxes, 0, 1, m)
+    g = _estimate(scene, sf, boxes, 0, 1, m, cfg=TwoViewConfig(keypoints="in_boxes"))
     assert g.status == "few_matches"
     assert g.num_matches == len(m)
     assert 8 <= g.num_used < 15  # only the matches inside matched boxes are used
+    g = _estimate(scene, sf, boxes, 0, 1, m)  # the default: every putative match goes to the solver
+    assert g.num_used == len(m) and g.status != "few_matches"
 
 
 def test_keypoints_all_uses_every_match(noisy):

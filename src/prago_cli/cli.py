@@ -121,7 +121,7 @@ def main() -> None:
 @click.option("--clip-boxes", is_flag=True, help="Clip boxes that stick out of their image instead of failing.")
 @click.option("--min-box-matches", type=click.IntRange(1), default=3, show_default=True, help="Matched boxes for a pair to be a view-graph edge.")
 @click.option("--attach-min-inliers", type=click.IntRange(0), default=6, show_default=True, help="Cameras that no verified pair reaches are attached through pairs with this many 5-point inliers (rough poses, listed in prago_run.json); 0: leave them out.")
-@click.option("--keypoints", type=click.Choice(["in_boxes", "all"]), default="in_boxes", show_default=True, help="Matches given to the 5-point solver: inside matched boxes (the paper's input) or all.")
+@click.option("--keypoints", type=click.Choice(["in_boxes", "all"]), default="all", show_default=True, help="Matches given to the 5-point solver: all putative matches, or only those inside matched boxes (the paper's input).")
 @click.option("--rotation-averaging", type=click.Choice(["auto", "prago", "irls", "glomap"]), default="auto", show_default=True, help="Rotation averaging: the PRAGO network (started from IRLS), robust L1+IRLS (Geman-McClure) or GLOMAP's averager; auto: prago whenever the weights load, else irls.")
 @click.option("--refine/--no-refine", "refine", default=None, help="Refine the relative poses with the PRAGO network (default: whenever the weights load).")
 @click.option("--weights", "weights_dir", type=click.Path(path_type=Path), default=None, help="Folder of PRAGO weights (default: $PRAGO_WEIGHTS_DIR, else the installed ones).")

@@ -41,7 +41,10 @@ class TwoViewConfig:
     max_iters: int = 10000
     min_matches: int = 15  # pairs with fewer putative matches are not estimated
     min_inliers: int = 15  # an estimated pair needs this many cheirality inliers to become an edge
-    keypoints: str = "in_boxes"  # "in_boxes": matches inside matched boxes (the paper's input) | "all"
+    # "all": every putative match (the default: on the TUM subsets, 4 RANSAC seeds, the median per-subset
+    # error 0.63-0.79 deg against 0.80-1.14 and as many or more subsets under 5 deg; fountain 0.044 against
+    # 0.034) | "in_boxes": matches inside matched boxes only (the paper's input)
+    keypoints: str = "all"
 
 
 def normalise_keypoints(camera: CameraSpec, keypoints: np.ndarray) -> np.ndarray:
