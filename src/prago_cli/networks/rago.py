@@ -11,8 +11,8 @@ support-weighted degree) is the identity, both in :func:`prago_cli.networks.data
 ``prago run`` (``tests/test_rotation_averaging.py`` pins that both fix this gauge). Started in another
 frame it averages worse (150 held-out synthetic graphs, ``rago_separate``: median per-graph error 8.1
 degrees from IRLS's frame, 19.1 from a rotated one). In that frame, handheld cameras are upright and
-the network uses it: on TUM subset g008 it places two parts that only wrong pairs join 17 degrees off
-where IRLS ends 65 degrees off. A gauge-equivariant variant (left updates in the camera frame; node
+the network uses it: on TUM subset g008 (``--keypoints in_boxes``, seed 0) it places two parts that only
+wrong pairs join 17 degrees off where IRLS ends 65 degrees off. A gauge-equivariant variant (left updates in the camera frame; node
 inputs the residuals ``E_ij R_i R_j^T - I`` and the orientations relative to the best-connected camera)
 trained with the same config averaged better on the synthetic graphs (prago 6.16 vs 6.24 degrees,
 raw+rago 5.89 vs 6.55, paper regime) but lost that real-data gain (g008 62.5 degrees) and the clean
