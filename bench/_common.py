@@ -32,8 +32,8 @@ def gt_intrinsics(dataset: Path) -> tuple[str, tuple[float, ...]]:
 
 
 class RssSampler:
-    """Samples the resident set size of this process and its children (the networks' worker process of
-    ``prago run``) every few ms; peak per labelled interval."""
+    """Samples the resident set size of this process and its children every few ms; peak per labelled
+    interval (``_worker.py``'s GLOMAP runs; ``prago run`` reports its own, see :func:`cli_run`)."""
 
     def __init__(self, period_s: float = 0.005):
         self.period_s = period_s
