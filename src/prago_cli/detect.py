@@ -48,7 +48,7 @@ class DetectConfig:
     max_area_frac: float = 0.60  # largest box, as a fraction of the image area
     max_aspect: float = 4.0  # largest max(w / h, h / w)
     nms_iou: float = 0.5  # a box overlapping a higher-ranked kept box by more IoU is dropped
-    top_n: int = 50  # boxes kept per image (the shipped boxes: 30; 50 measured better on TUM, 80 worse)
+    top_n: int = 50  # boxes kept per image (the shipped boxes: 30; 50 measured better on TUM with in-box matches, equal with all matches; 80 worse)
     seed: int = 0  # seeds selective search's ranking, per image
     workers: int = 1  # images processed in parallel (worker processes); results do not depend on it
 
