@@ -127,6 +127,11 @@ def cli_run(argv: list[str], out: Path, check: bool = True) -> dict:
             "num_registered": report["num_registered"]}
 
 
+def outside_pipeline_s(run: dict) -> float:
+    """Wall time of a :func:`cli_run` run outside ``pipeline.run``: start-up, imports, writing the model."""
+    return run["wall_s"] - run["timings"]["total"]
+
+
 def peak_total(run: dict) -> float:
     """Peak memory of a :func:`cli_run` run (MB): the process's and the networks' worker's, each its own peak
     (together an upper bound of what both held at once)."""

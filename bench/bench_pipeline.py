@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, cli_run, fmt, gt_intrinsics, link_subset, peak_total, require_shared_data, run_worker  # noqa: E402
+from _common import ROOT, cli_run, fmt, gt_intrinsics, link_subset, outside_pipeline_s, peak_total, require_shared_data, run_worker  # noqa: E402
 
 from prago_cli.evaluation import evaluate_model_dir, find_models, load_poses, summarize  # noqa: E402
 
@@ -119,10 +119,10 @@ def print_tables(name: str, res: dict) -> dict:
             v = [r["timings"].get(st, 0.0) for r in runs]
             cells.append(f"{statistics.mean(v):.2f} / {max(v):.2f}")
         tot = [r["timings"]["total"] for r in runs]
-        imp = [r["wall_s"] - r["timings"]["total"] for r in runs]  # start-up, imports, writing the model
+        outside = [outside_pipeline_s(r) for r in runs]
         wall = [r["wall_s"] for r in runs]
         peak = [peak_total(r) for r in runs]
-        print(f"| time | " + " | ".join(cells) + f" | {statistics.mean(tot):.2f} / {max(tot):.2f} | {statistics.mean(imp):.2f} | "
+        print(f"| time | " + " | ".join(cells) + f" | {statistics.mean(tot):.2f} / {max(tot):.2f} | {statistics.mean(outside):.2f} | "
               f"{statistics.mean(wall):.2f} / {max(wall):.2f} | {max(peak):.0f} MB |")
         mem = []
         for st in stages:

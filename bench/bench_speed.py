@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, SHARED_DATA, cli_run, gt_intrinsics, peak_total  # noqa: E402
+from _common import ROOT, SHARED_DATA, cli_run, gt_intrinsics, outside_pipeline_s, peak_total  # noqa: E402
 
 
 def make_thirty(dst: Path) -> tuple[Path, Path, Path]:
@@ -77,7 +77,7 @@ def measure(label: str, args: list[str], out: Path, repeat: int, stages: list[st
     peak = max(peak_total(r) for r in ok)
     cells = " | ".join(f"{statistics.median([r['timings'].get(s, 0.0) for r in ok]):.2f}" for s in stages)
     print(f"| {label} | {ok[0]['num_registered']} | {statistics.median(wall):.2f} (min {min(wall):.2f}) | "
-          f"{statistics.median([r['wall_s'] - r['timings']['total'] for r in ok]):.2f} | {cells} | {peak:.0f} |")
+          f"{statistics.median([outside_pipeline_s(r) for r in ok]):.2f} | {cells} | {peak:.0f} |")
     return {"wall_s": wall, "stages": stages, "runs": ok, "peak_rss_mb": peak}
 
 

@@ -157,15 +157,14 @@ def test_status_few_matches_inside_boxes(noisy):
     assert g.status == "few_matches"
     assert g.num_matches == len(m)
     assert 8 <= g.num_used < 15  # only the matches inside matched boxes are used
-    g = _estimate(scene, sf, boxes, 0, 1, m)  # the default: every putative match goes to the solver
-    assert g.num_used == len(m) and g.status != "few_matches"
 
 
 def test_keypoints_all_uses_every_match(noisy):
     scene, sf, boxes = noisy
     m = sf.gt_matches(0, 1)
     g_all = _estimate(scene, sf, boxes, 0, 1, m, cfg=TwoViewConfig(keypoints="all"))
-    g_box = _estimate(scene, sf, boxes, 0, 1, m)
+    g_box = _estimate(scene, sf, boxes, 0, 1, m, cfg=TwoViewConfig(keypoints="in_boxes"))
+    assert TwoViewConfig().keypoints == "all"  # the default: every putative match goes to the solver
     assert g_all.num_used == len(m)
     assert g_box.num_used <= len(m)
     assert g_all.status == g_box.status == "ok"
