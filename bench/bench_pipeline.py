@@ -3,7 +3,7 @@ COLMAP's global SfM (GLOMAP, ``pycolmap.global_mapping``) on the same images and
 
     python bench/bench_pipeline.py [--sets tum_fr3_office strecha_fountain] [--limit N] [--no-glomap]
                                    [--pipelines prago,prago classical,prago+BA] [--weights DIR]
-                                   [--workdir DIR] [--json FILE]
+                                   [--workdir DIR] [--json FILE] [--prago-args "--features asift"]
 
 For every subset of ``subsets.json``: ``prago run`` (the initialisation, with the PRAGO networks when the
 weights load), the classical path (``--no-refine --rotation-averaging irls``) and ``prago run --bundle-adjust``,
@@ -44,7 +44,8 @@ def evaluate_output(gt_dir: Path, out: Path, names: list[str]) -> dict:
     return evaluate_model_dir(gt_dir, out, names)
 
 
-def bench_set(dataset: Path, workdir: Path, limit: int | None, glomap: bool, pipelines=tuple(PRAGO_FLAGS), weights: Path | None = None) -> dict:
+def bench_set(dataset: Path, workdir: Path, limit: int | None, glomap: bool, pipelines=tuple(PRAGO_FLAGS), weights: Path | None = None,
+              prago_args: tuple[str, ...] = ()) -> dict:
     subsets = json.loads((dataset / "subsets.json").read_text())
     model, params = gt_intrinsics(dataset)
     params_s = ",".join(f"{p:g}" for p in params)
@@ -55,7 +56,7 @@ def bench_set(dataset: Path, workdir: Path, limit: int | None, glomap: bool, pip
         base = workdir / dataset.name / gid
         images = link_subset(dataset / "images", names, base / "images")
         for label in pipelines:
-            extra = PRAGO_FLAGS[label] + (["--weights", str(weights)] if weights else [])
+            extra = PRAGO_FLAGS[label] + (["--weights", str(weights)] if weights else []) + list(prago_args)
             out = base / label.replace("+", "_").replace(" ", "_")
             r = cli_run([str(images), str(dataset / "boxes.json"), "--camera-model", model, "--camera-params", params_s, *extra], out, check=False)
             runs[label].append(r)
@@ -142,6 +143,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="also write all per-subset metrics here")
     ap.add_argument("--pipelines", default=",".join(PRAGO_FLAGS), help=f"prago variants to run, comma-separated, of {', '.join(PRAGO_FLAGS)}")
     ap.add_argument("--weights", type=Path, default=None, help="PRAGO weights folder (default: the installed ones)")
+    ap.add_argument("--prago-args", default="", help='more options for every prago run, e.g. "--features asift"')
     args = ap.parse_args()
     data = require_shared_data(args.data) if args.data else require_shared_data()
     report = {}
@@ -150,7 +152,7 @@ def main() -> None:
         unknown = set(chosen) - set(PRAGO_FLAGS)
         if unknown:
             ap.error(f"unknown pipelines {sorted(unknown)}")
-        res = bench_set(data / name, args.workdir, args.limit, not args.no_glomap, chosen, args.weights)
+        res = bench_set(data / name, args.workdir, args.limit, not args.no_glomap, chosen, args.weights, tuple(args.prago_args.split()))
         report[name] = {"summary": print_tables(name, res), "runs": res["runs"],
                         "per_subset": {p: [{k: r[k] for k in ("n_images", "n_registered", "rot_mean_deg", "pos_mean_m")} for r in rows]
                                        for p, rows in res["rows"].items()}}

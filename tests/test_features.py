@@ -330,3 +330,120 @@ def test_extract_features_in_image_order(textured_pair, tmp_path):
     np.testing.assert_array_equal(out[0].keypoints, f1.keypoints)
     assert out[1].keypoints[:, 0].max() <= 300 and out[1].keypoints[:, 1].max() <= 200
     assert seen == [("features", 1, 2), ("features", 2, 2)]
+
+
+# ----------------------------------------------------------------------------------- affine-simulated SIFT
+
+
+def test_affine_views_map_keypoints_back_exactly():
+    """SIFT on every simulated view, keypoints mapped back through the view's matrix: blob centres without
+    bias in any view (cv2.AffineFeature is off by 0.5 to 1.8 px here)."""
+    from prago_cli.features import _affine_views
+
+    img, pts = _blobs(np.random.default_rng(3), 640, 480, step=24)
+    sift = cv2.SIFT_create(contrastThreshold=0.01)
+    views = list(_affine_views(img, 3))
+    assert len(views) == 10  # tilt 1: one view; sqrt 2: rolls every 50.9 deg (4); 2: every 36 deg (5)
+    for view, mask, A in views:
+        kps, _ = sift.detectAndCompute(view, mask)
+        xy_view = np.array([k.pt for k in kps]) - SIFT_UPSCALE_OFFSET_PX
+        A_inv = np.linalg.inv(np.vstack([A, [0.0, 0.0, 1.0]]))[:2]
+        off, _ = _offsets_to_blobs(xy_view @ A_inv[:, :2].T + A_inv[:, 2] + 0.5, pts)
+        assert len(off) > 300
+        assert np.all(np.abs(np.median(off, axis=0)) < 0.02)
+
+
+def test_asift_keypoints_are_one_per_place_with_extra_descriptors(textured_pair):
+    cfg = FeaturesConfig(method="asift")
+    img = cv2.imread(str(textured_pair[4] / "a.png"), cv2.IMREAD_GRAYSCALE)
+    f = extract_one(ImageInfo("a.png", textured_pair[4] / "a.png", img.shape[1], img.shape[0]), cfg)
+    plain = extract_one(ImageInfo("a.png", textured_pair[4] / "a.png", img.shape[1], img.shape[0]), FeaturesConfig(method="sift"))
+    assert len(f.extra_keypoint) > 0 and len(f) + len(f.extra_keypoint) <= cfg.num_features == 4000
+    assert f.extra_descriptors.shape == (len(f.extra_keypoint), 128)
+    np.testing.assert_allclose(np.linalg.norm(f.extra_descriptors, axis=1), 1.0, atol=1e-5)
+    assert f.extra_keypoint.min() >= 0 and f.extra_keypoint.max() < len(f)
+    # with nothing dropped by the cap, every plain keypoint is kept where it is (the most precise position)
+    # and the simulated views add keypoints and descriptors
+    every = extract_one(ImageInfo("a.png", textured_pair[4] / "a.png", img.shape[1], img.shape[0]),
+                        FeaturesConfig(method="asift", max_num_features=10**6))
+    d = np.linalg.norm(plain.keypoints[:, None] - every.keypoints[None], axis=2).min(axis=1)
+    assert np.all(d < 1e-6)
+    assert len(every) > 1.5 * len(plain) and len(every.extra_keypoint) > len(plain)
+
+
+def test_merge_views_rule():
+    """Later views' detections within the radius of a kept keypoint with a scale within 2x become its
+    extra descriptors; farther or differently sized ones, and the plain view's own, stay keypoints."""
+    from prago_cli.features import _merge_views
+
+    xy = np.array([[10.0, 10.0], [10.2, 10.0], [40.0, 5.0],    # view 0 (plain): two close ones both stay
+                   [10.5, 10.3], [40.0, 5.9], [40.0, 5.5],     # view 1: merges into 0; merges into 2; scale 3x: new
+                   [70.0, 70.0],                               # view 1: far from all: new
+                   [70.3, 70.0], [12.0, 10.0]])                # view 2: merges into the view-1 keypoint; 1.8 px: new
+    size = np.array([2.0, 2.0, 4.0, 2.5, 4.0, 12.0, 3.0, 3.0, 2.0])
+    views = np.array([0, 0, 0, 1, 1, 1, 1, 2, 2])
+    desc = np.arange(9, dtype=np.float32)[:, None] * np.ones((1, 128), np.float32)
+    kxy, ksize, _, kdesc, edesc, eowner = _merge_views(xy, size, np.zeros(9), desc, views, 1.0)
+    np.testing.assert_array_equal(kxy, xy[[0, 1, 2, 5, 6, 8]])
+    np.testing.assert_array_equal(kdesc[:, 0], [0, 1, 2, 5, 6, 8])
+    np.testing.assert_array_equal(edesc[:, 0], [3, 4, 7])
+    # 3 -> keypoint 1 (the nearer of 0 and 1), 4 -> 2, 7 -> the keypoint made from detection 6 (index 4)
+    np.testing.assert_array_equal(eowner, [1, 2, 4])
+
+
+def test_grouped_matching_compares_keypoints_by_their_best_descriptors(rng):
+    from prago_cli.features import keypoint_groups
+    from prago_cli.types import ImageFeatures
+
+    def feats(n_kp, n_extra):
+        d = random_unit(rng, n_kp + n_extra)
+        owner = rng.integers(0, n_kp, n_extra)
+        z = np.zeros(n_kp, np.float32)
+        return ImageFeatures(np.zeros((n_kp, 2)), d[:n_kp], z, z, np.zeros((n_kp, 3), np.uint8), d[n_kp:], owner)
+
+    f1, f2 = feats(40, 30), feats(50, 45)
+    # make 15 distinct pairs of keypoints match through an extra descriptor of f2 (and of f1 for even k)
+    f1.extra_keypoint[0:15:2] = 20 + np.arange(0, 15, 2)  # owners apart from keypoints 1, 3, ..., 13
+    f2.extra_keypoint[:15] = rng.permutation(50)[:15]
+    for k in range(15):
+        src = f1.descriptors[k] if k % 2 else f1.extra_descriptors[k]
+        near = src + 0.02 * rng.normal(size=128)  # near copies (no exact ties)
+        f2.extra_descriptors[k] = near / np.linalg.norm(near)
+    (d1, s1), (d2, s2) = keypoint_groups(f1), keypoint_groups(f2)
+    got = match_descriptors(d1, d2, MatchingConfig(ratio=0.8), s1, s2)
+    # reference: keypoint similarity = max over all descriptor pairs, then the plain rule on it
+    def all_desc(f):
+        return [np.vstack([f.descriptors[k:k + 1], f.extra_descriptors[f.extra_keypoint == k]]) for k in range(len(f))]
+    a1, a2 = all_desc(f1), all_desc(f2)
+    sim = np.array([[float((x @ y.T).max()) for y in a2] for x in a1])
+    best = sim.argmax(1)
+    srt = np.sort(sim, axis=1)
+    dist = lambda c: np.sqrt(np.maximum(2 - 2 * c, 0))  # noqa: E731
+    keep = (dist(srt[:, -1]) < 0.8 * dist(srt[:, -2])) & (sim[np.arange(len(sim)), best] >= sim.max(0)[best])
+    np.testing.assert_array_equal(got, np.stack([np.flatnonzero(keep), best[keep]], axis=1))
+    planted = {(int(f1.extra_keypoint[k]) if k % 2 == 0 else k, int(f2.extra_keypoint[k])) for k in range(15)}
+    assert len(planted & {tuple(m) for m in got.tolist()}) >= 12  # found through extra descriptors
+
+
+def test_asift_matches_a_strongly_foreshortened_view(tmp_path):
+    """A view tilted by 3x along a diagonal (about 70 degrees off the surface normal): affine
+    simulation finds correct matches where plain SIFT finds few."""
+    rng = np.random.default_rng(11)
+    img = _textured(rng, 480, 640, 900)
+    h, w = img.shape
+    c, s = np.cos(np.deg2rad(30)), np.sin(np.deg2rad(30))
+    R = np.array([[c, -s], [s, c]])
+    A = R @ np.diag([1.0 / 3.0, 1.0]) @ R.T
+    H = np.eye(3)
+    H[:2, :2] = A
+    H[:2, 2] = np.array([w / 2, h / 2]) - A @ np.array([w / 2, h / 2])
+    img2 = cv2.warpPerspective(img, _shift(-0.5) @ H @ _shift(0.5), (w, h), flags=cv2.INTER_AREA)
+    i1, i2 = _write(tmp_path, "a.png", img), _write(tmp_path, "b.png", img2)
+    correct = {}
+    for method in ("sift", "asift"):
+        cfg = FeaturesConfig(method=method)
+        fs = [extract_one(i1, cfg), extract_one(i2, cfg)]
+        m = match_all_pairs(fs)[(0, 1)]
+        err = np.linalg.norm(_apply_h(H, fs[0].keypoints[m[:, 0]]) - fs[1].keypoints[m[:, 1]], axis=1)
+        correct[method] = int(np.sum(err < 2.0))
+    assert correct["asift"] > 3 * max(correct["sift"], 10), correct

@@ -125,7 +125,8 @@ def main() -> None:
 @click.option("--rotation-averaging", type=click.Choice(["auto", "prago", "irls", "glomap"]), default="auto", show_default=True, help="Rotation averaging: the PRAGO network (started from IRLS), robust L1+IRLS (Geman-McClure) or GLOMAP's averager; auto: prago whenever the weights load, else irls.")
 @click.option("--refine/--no-refine", "refine", default=None, help="Refine the relative poses with the PRAGO network (default: whenever the weights load).")
 @click.option("--weights", "weights_dir", type=click.Path(path_type=Path), default=None, help="Folder of PRAGO weights (default: $PRAGO_WEIGHTS_DIR, else the installed ones).")
-@click.option("--max-features", type=click.IntRange(100), default=8000, show_default=True, help="SIFT keypoints per image.")
+@click.option("--features", "feature_method", type=click.Choice(["sift", "asift"]), default="sift", show_default=True, help="Local features: SIFT, or affine-simulated SIFT (more matches between views far apart; slower, less precise).")
+@click.option("--max-features", type=click.IntRange(100), default=None, help="Strongest detections kept per image  [default: 8000 for sift, 4000 for asift]")
 @click.option("--bundle-adjust", is_flag=True, help="Refine each model with pycolmap's bundle adjustment before writing it.")
 @click.option("--database", type=click.Path(path_type=Path), default=None, help="Also write a COLMAP database (keypoints, matches, two-view geometries) here.")
 @click.option("--output-format", type=click.Choice(["bin", "txt"]), default="bin", show_default=True, help="COLMAP model format.")
@@ -137,7 +138,7 @@ def main() -> None:
 @click.option("-v", "--verbose", count=True, help="More detail on stderr (-vv: also COLMAP's own logs).")
 @click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr.")
 def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params, cameras_file, clip_boxes, min_box_matches,
-            attach_min_inliers, keypoints, rotation_averaging, refine, weights_dir, max_features, bundle_adjust, database, output_format, seed, threads, overwrite,
+            attach_min_inliers, keypoints, rotation_averaging, refine, weights_dir, feature_method, max_features, bundle_adjust, database, output_format, seed, threads, overwrite,
             as_json, plot, verbose, quiet) -> None:
     """Reconstruct IMAGES (a folder) with the objectness boxes in BOXES (prago-boxes/1 or COCO JSON)."""
     loader = None
@@ -165,7 +166,7 @@ def run_cmd(images: Path, boxes: Path, output: Path, camera_model, camera_params
         cfg = RunConfig(seed=seed, num_threads=threads).replace(
             boxes={"clip": clip_boxes},
             cameras={"camera_model": camera_model, "camera_params": params, "cameras_file": cameras_file},
-            features={"max_num_features": max_features, "num_threads": threads},
+            features={"method": feature_method, "max_num_features": max_features, "num_threads": threads},
             matching={"num_threads": threads},
             box_association={"min_box_matches": min_box_matches},
             view_graph={"attach_min_inliers": attach_min_inliers},

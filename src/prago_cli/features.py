@@ -1,7 +1,9 @@
 """Stage 1: local features and putative matches.
 
-OpenCV SIFT with RootSIFT descriptors, then for every image pair mutual nearest neighbours that pass
-Lowe's ratio test. Matching is one matrix product of unit RootSIFT descriptors per pair (the squared
+OpenCV SIFT with RootSIFT descriptors, optionally affine-simulated (``method="asift"``: SIFT also run
+on the image tilted by sqrt 2 and 2 in several directions, so that views 30-70 degrees apart still
+share matches), then for every image pair mutual nearest neighbours that pass Lowe's ratio
+test. Matching is one matrix product of unit RootSIFT descriptors per pair (the squared
 distance of unit vectors is ``2 - 2 cos``), which gives the same matches as ``cv2.BFMatcher`` and
 runs several times faster.
 
@@ -25,16 +27,37 @@ from prago_cli.types import ImageFeatures, ImageInfo
 Progress = Callable[[str, int, int], None]
 
 
+# OpenCV's SIFT builds its pyramid on a 2x upsampled image and maps back with x / 2 instead of
+# (x + 0.5) / 2 - 0.5, which puts every keypoint 0.25 px right and down of its true place
+# (measured: 0.252, 0.250 px on blobs). enable_precise_upscale=True removes the offset but also
+# changes the keypoints, and measured worse on the TUM subsets (median 0.88 against 0.75 deg), so
+# the offset is corrected instead (in the image SIFT ran on: with asift, in each simulated view).
 SIFT_UPSCALE_OFFSET_PX = 0.25
 
 
 @dataclass(frozen=True)
 class FeaturesConfig:
-    max_num_features: int = 8000  # keep the strongest keypoints
+    method: str = "sift"  # sift | asift (affine-simulated SIFT: wide viewpoint changes, slower)
+    max_num_features: int | None = None  # the strongest detections kept; None: 8000 for sift, 4000 for asift
     contrast_threshold: float = 0.01  # below OpenCV's 0.04: low-texture indoor views need more keypoints
     edge_threshold: float = 10.0  # OpenCV default
     max_image_size: int = 1600  # longer side larger than this is downscaled for extraction (0: never)
     num_threads: int = 2  # images extracted in parallel
+    affine_tilts: int = 3  # asift: tilts sqrt(2)^k, k < affine_tilts (1, sqrt 2, 2: 10 views)
+    affine_merge_px: float = 1.0  # asift: detections this close (in the image SIFT ran on) are one keypoint
+
+    def __post_init__(self) -> None:
+        if self.method not in ("sift", "asift"):
+            raise ValueError(f"unknown feature method {self.method!r} (sift or asift)")
+        if (self.max_num_features is not None and self.max_num_features < 1) or self.affine_tilts < 1:
+            raise ValueError("need max_num_features >= 1 and affine_tilts >= 1")
+
+    @property
+    def num_features(self) -> int:
+        """``max_num_features`` or the method's default (asift: every detection costs matching time)."""
+        if self.max_num_features is not None:
+            return self.max_num_features
+        return 8000 if self.method == "sift" else 4000
 
 
 @dataclass(frozen=True)
@@ -63,30 +86,136 @@ def extract_one(image: ImageInfo, cfg: FeaturesConfig) -> ImageFeatures:
     # each side is rounded on its own: scale the axes separately
     sx = gray_small.shape[1] / float(w)
     sy = gray_small.shape[0] / float(h)
-    sift = cv2.SIFT_create(
-        nfeatures=cfg.max_num_features, contrastThreshold=cfg.contrast_threshold, edgeThreshold=cfg.edge_threshold
-    )
-    kps, desc = sift.detectAndCompute(gray_small, None)
-    if desc is None or len(kps) == 0:
+    xy_small, size, angle_deg, desc, extra_desc, extra_kp = _detect(gray_small, cfg)
+    if len(xy_small) == 0:
         return ImageFeatures(
             keypoints=np.zeros((0, 2)), descriptors=np.zeros((0, 128), np.float32),
             scales=np.zeros(0, np.float32), orientations=np.zeros(0, np.float32), colors=np.zeros((0, 3), np.uint8),
         )
-    # OpenCV's SIFT builds its pyramid on a 2x upsampled image and maps back with x / 2 instead of
-    # (x + 0.5) / 2 - 0.5, which puts every keypoint 0.25 px right and down of its true place
-    # (measured: 0.252, 0.250 px on blobs). enable_precise_upscale=True removes the offset but also
-    # changes the keypoints, and measured worse on the TUM subsets (median 0.88 against 0.75 deg), so
-    # the offset is corrected here instead.
-    xy_small = np.array([k.pt for k in kps], dtype=np.float64) - SIFT_UPSCALE_OFFSET_PX
     # OpenCV pixel centres are at integers; rescale about pixel centres, then shift to prago pixels.
     xy_cv = (xy_small + 0.5) / np.array([sx, sy]) - 0.5
     keypoints = opencv_to_colmap_pixels(xy_cv)
-    scales = np.array([k.size for k in kps], dtype=np.float32) / np.float32(0.5 * (sx + sy))
-    orientations = np.deg2rad(np.array([k.angle for k in kps], dtype=np.float32))
+    scales = size.astype(np.float32) / np.float32(0.5 * (sx + sy))
+    orientations = np.deg2rad(angle_deg).astype(np.float32)
     xi = np.clip(np.round(xy_cv[:, 0]).astype(int), 0, w - 1)
     yi = np.clip(np.round(xy_cv[:, 1]).astype(int), 0, h - 1)
     colors = rgb[yi, xi].astype(np.uint8)
-    return ImageFeatures(keypoints, _root_sift(desc), scales, orientations, colors)
+    return ImageFeatures(keypoints, _root_sift(desc), scales, orientations, colors, _root_sift(extra_desc), extra_kp)
+
+
+_NO_KEYPOINTS = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128), np.float32),
+                 np.zeros((0, 128), np.float32), np.zeros(0, np.int64))
+
+
+def _detect(gray: np.ndarray, cfg: FeaturesConfig) -> tuple[np.ndarray, ...]:
+    """Keypoints of one grey image, from the ``max_num_features`` strongest detections:
+    ``(xy, size, angle_deg, desc, extra_desc, extra_keypoint)`` (extras: see :class:`ImageFeatures`).
+
+    ``xy`` are OpenCV pixel coordinates of this image (centres at integers) with SIFT's upscale offset
+    removed (see :data:`SIFT_UPSCALE_OFFSET_PX`); ``size`` and ``angle_deg`` as OpenCV's keypoints have
+them (for asift mapped back to this image: size by the square root of the area change).
+
+    ``asift`` runs SIFT on affine-warped copies of the image (:func:`_affine_views`) and maps each
+    keypoint back through the inverse warp, the offset removed in the warped image where SIFT made it;
+    detections of one place in several views become one keypoint with several descriptors
+    (:func:`_merge_views`). ``cv2.AffineFeature`` does the same but maps keypoints back with a per-view bias
+    (measured on blobs: 0.5 to 1.8 px), so it is not used.
+    """
+    if cfg.method == "sift":
+        sift = cv2.SIFT_create(nfeatures=cfg.num_features, contrastThreshold=cfg.contrast_threshold,
+                               edgeThreshold=cfg.edge_threshold)
+        kps, desc = sift.detectAndCompute(gray, None)
+        if desc is None or not kps:
+            return _NO_KEYPOINTS
+        xy = np.array([k.pt for k in kps], dtype=np.float64) - SIFT_UPSCALE_OFFSET_PX
+        return xy, np.array([k.size for k in kps]), np.array([k.angle for k in kps]), desc, _NO_KEYPOINTS[3], np.zeros(0, np.int64)
+    sift = cv2.SIFT_create(nfeatures=0, contrastThreshold=cfg.contrast_threshold, edgeThreshold=cfg.edge_threshold)
+    parts = []
+    for view, mask, A in _affine_views(gray, cfg.affine_tilts):
+        kps, desc = sift.detectAndCompute(view, mask)
+        if desc is None or not kps:
+            continue
+        xy_view = np.array([k.pt for k in kps], dtype=np.float64) - SIFT_UPSCALE_OFFSET_PX
+        A_inv = np.linalg.inv(np.vstack([A, [0.0, 0.0, 1.0]]))[:2]
+        xy = xy_view @ A_inv[:, :2].T + A_inv[:, 2]
+        ang = np.deg2rad([k.angle for k in kps])
+        d = np.stack([np.cos(ang), np.sin(ang)], axis=1) @ A_inv[:, :2].T
+        size = np.array([k.size for k in kps]) * np.sqrt(abs(np.linalg.det(A_inv[:, :2])))
+        parts.append((xy, size, np.rad2deg(np.arctan2(d[:, 1], d[:, 0])) % 360.0, desc, np.array([k.response for k in kps])))
+    if not parts:
+        return _NO_KEYPOINTS
+    views = np.concatenate([np.full(len(p[0]), v) for v, p in enumerate(parts)])
+    xy, size, angle, desc, response = (np.concatenate(c) for c in zip(*parts))
+    # the strongest detections over all views (keeping the plain image's first measured worse on the TUM
+    # subsets), ties broken by position: the choice never depends on the order of the views
+    keep = np.lexsort((xy[:, 1], xy[:, 0], -response))[: cfg.num_features]
+    keep = keep[np.lexsort((keep, views[keep]))]  # by view (plain image first), then detection order
+    return _merge_views(xy[keep], size[keep], angle[keep], desc[keep], views[keep], cfg.affine_merge_px)
+
+
+def _merge_views(xy, size, angle, desc, views, radius_px: float):
+    """One keypoint per place: a keypoint of a later view within ``radius_px`` of a kept one (scales within
+    2x) adds its descriptor to the kept keypoint (``extra``) instead of becoming a keypoint of its own.
+
+    The plain image's keypoints come first and keep their (most precise) positions: the simulated views'
+    subsampling costs localisation (homography test: median 0.14 px plain, 0.38 px over all views), and
+    one scene point must not become several keypoints of one image (tracks would see it twice).
+    Returns ``(xy, size, angle, desc, extra_desc, extra_keypoint)``.
+    """
+    from scipy.spatial import cKDTree
+
+    kept = np.flatnonzero(views == views.min()) if len(views) else np.zeros(0, np.int64)
+    extra_rows: list[np.ndarray] = []
+    extra_owner: list[np.ndarray] = []
+    for v in np.unique(views)[1:]:
+        rows = np.flatnonzero(views == v)
+        dist, nn = cKDTree(xy[kept]).query(xy[rows], k=1, distance_upper_bound=radius_px)
+        hit = np.isfinite(dist)
+        ratio = size[rows[hit]] / np.maximum(size[kept[nn[hit]]], 1e-9)
+        same = np.zeros(len(rows), bool)
+        same[np.flatnonzero(hit)[(ratio > 0.5) & (ratio < 2.0)]] = True
+        extra_rows.append(rows[same])
+        extra_owner.append(nn[same])  # positions in ``kept`` so far (new keypoints are appended after)
+        kept = np.concatenate([kept, rows[~same]])
+    e_rows = np.concatenate(extra_rows) if extra_rows else np.zeros(0, np.int64)
+    e_owner = np.concatenate(extra_owner).astype(np.int64) if extra_owner else np.zeros(0, np.int64)
+    return xy[kept], size[kept], angle[kept], desc[kept], desc[e_rows], e_owner
+
+
+def _affine_views(gray: np.ndarray, num_tilts: int):
+    """The simulated views of ASIFT (Morel and Yu 2009): yields ``(view, mask, A)``, ``A`` (2, 3) mapping
+    OpenCV pixel coordinates of ``gray`` to the view's.
+
+    Tilts ``t = sqrt(2)^k`` for ``k < num_tilts``; for each, rolls ``phi`` in steps of 72 / t degrees
+    below 180. A view rotates the image by ``phi`` (into its bounding box), blurs along x with
+    ``sigma = 0.8 sqrt(t^2 - 1)`` and subsamples x by ``t``. Both warps are ``cv2.warpAffine`` with an
+    explicit matrix in OpenCV coordinates, so ``A`` is exact.
+    """
+    h, w = gray.shape
+    full = np.full((h, w), 255, np.uint8)
+    yield gray, None, np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+    for k in range(1, num_tilts):
+        t = np.sqrt(2.0) ** k
+        step = 72.0 / t
+        for phi in step * np.arange(int(np.ceil(180.0 / step - 1e-6))):  # below 180 (sqrt(2)^2 is 2 + 4e-16)
+            c, s = np.cos(np.deg2rad(phi)), np.sin(np.deg2rad(phi))
+            R = np.array([[c, -s], [s, c]])
+            rc = corners @ R.T
+            lo = rc.min(axis=0)
+            size = np.ceil(rc.max(axis=0) - lo).astype(int)
+            A_rot = np.hstack([R, (-0.5 - lo)[:, None]])
+            rot = cv2.warpAffine(gray, A_rot, (int(size[0]), int(size[1])), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            m = cv2.warpAffine(full, A_rot, (int(size[0]), int(size[1])), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+            rot = cv2.GaussianBlur(rot, (0, 0), sigmaX=0.8 * np.sqrt(t * t - 1.0), sigmaY=0.01)
+            # x_view = (x + 0.5) / t - 0.5: pixel areas scale about their corners
+            A_sub = np.array([[1.0 / t, 0.0, 0.5 / t - 0.5], [0.0, 1.0, 0.0]])
+            out_w = int(np.floor(size[0] / t))
+            view = cv2.warpAffine(rot, A_sub, (out_w, int(size[1])), flags=cv2.INTER_LINEAR)
+            mask = cv2.warpAffine(m, A_sub, (out_w, int(size[1])), flags=cv2.INTER_NEAREST)
+            mask = cv2.erode(mask, np.ones((5, 5), np.uint8))  # no keypoints on the warped image's border
+            A = A_sub @ np.vstack([A_rot, [0.0, 0.0, 1.0]])
+            yield view, mask, A
 
 
 def extract_features(
@@ -103,16 +232,29 @@ def extract_features(
     return out  # type: ignore[return-value]
 
 
-def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, cfg: MatchingConfig = MatchingConfig()) -> np.ndarray:
+def match_descriptors(
+    desc1: np.ndarray, desc2: np.ndarray, cfg: MatchingConfig = MatchingConfig(),
+    starts1: np.ndarray | None = None, starts2: np.ndarray | None = None,
+) -> np.ndarray:
     """Mutual nearest neighbours passing the ratio test; (M, 2) int64 indices, sorted by the first column.
+
+    ``starts``: the rows of ``desc`` are grouped by keypoint (keypoint ``k`` owns rows
+    ``starts[k]:starts[k + 1]``, see :func:`keypoint_groups`); keypoints are then compared by their most
+    similar pair of descriptors and the indices are keypoints. Without it every row is a keypoint.
 
     Row-wise reductions only (a column-wise argmax over the similarity matrix is ~40x slower): the
     mutual check compares each row's best similarity with its column's maximum.
     """
-    if len(desc1) < 2 or len(desc2) < 2:
+    n1 = len(desc1) if starts1 is None else len(starts1)
+    n2 = len(desc2) if starts2 is None else len(starts2)
+    if n1 < 2 or n2 < 2:
         return np.zeros((0, 2), dtype=np.int64)
     sim = desc1 @ desc2.T  # (N1, N2) cosine similarity of unit descriptors
-    rows = np.arange(len(desc1))
+    if starts1 is not None:
+        sim = np.maximum.reduceat(sim, starts1, axis=0)
+    if starts2 is not None:
+        sim = np.maximum.reduceat(sim, starts2, axis=1)
+    rows = np.arange(n1)
     best = sim.argmax(axis=1)
     s1 = sim[rows, best].copy()
     col_max = sim.max(axis=0) if cfg.mutual else None
@@ -127,6 +269,17 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, cfg: MatchingConfig 
     return np.stack([rows[keep], best[keep]], axis=1).astype(np.int64)
 
 
+def keypoint_groups(features: ImageFeatures) -> tuple[np.ndarray, np.ndarray | None]:
+    """All descriptors of an image ordered by keypoint, and where each keypoint's rows start
+    (``None`` when every keypoint has one descriptor): the input of :func:`match_descriptors`."""
+    if len(features.extra_keypoint) == 0:
+        return features.descriptors, None
+    owner = np.concatenate([np.arange(len(features)), features.extra_keypoint])
+    order = np.argsort(owner, kind="stable")
+    stacked = np.concatenate([features.descriptors, features.extra_descriptors])[order]
+    return stacked, np.searchsorted(owner[order], np.arange(len(features)))
+
+
 def match_all_pairs(
     features: list[ImageFeatures],
     cfg: MatchingConfig = MatchingConfig(),
@@ -136,9 +289,11 @@ def match_all_pairs(
     """Putative matches for every pair ``(i, j)``, ``i < j`` (all pairs unless ``pairs`` is given)."""
     todo = list(combinations(range(len(features)), 2)) if pairs is None else sorted(pairs)
     out: dict[tuple[int, int], np.ndarray] = {}
+    groups = [keypoint_groups(f) for f in features]
 
     def work(p: tuple[int, int]) -> np.ndarray:
-        return match_descriptors(features[p[0]].descriptors, features[p[1]].descriptors, cfg)
+        (d1, s1), (d2, s2) = groups[p[0]], groups[p[1]]
+        return match_descriptors(d1, d2, cfg, s1, s2)
 
     with ThreadPoolExecutor(max_workers=max(1, cfg.num_threads)) as pool:
         for k, (p, m) in enumerate(zip(todo, pool.map(work, todo))):

@@ -94,6 +94,10 @@ class ImageFeatures:
     scales: np.ndarray  # (N,) float32, SIFT scale (pixels of the original image)
     orientations: np.ndarray  # (N,) float32, radians
     colors: np.ndarray  # (N, 3) uint8, RGB at the keypoint
+    # more descriptors of the same keypoints (asift: one per simulated view that found the keypoint again);
+    # matching compares keypoints by their best pair of descriptors
+    extra_descriptors: np.ndarray = field(default_factory=lambda: np.zeros((0, 128), np.float32))  # (E, 128)
+    extra_keypoint: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (E,) index into keypoints
 
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
