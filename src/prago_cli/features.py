@@ -146,7 +146,7 @@ them (for asift mapped back to this image: size by the square root of the area c
         return _NO_KEYPOINTS
     views = np.concatenate([np.full(len(p[0]), v) for v, p in enumerate(parts)])
     xy, size, angle, desc, response = (np.concatenate(c) for c in zip(*parts))
-    # the strongest detections over all views (keeping the plain image's first measured worse on the TUM
+    # the strongest detections over all views (keeping the plain image's first measured worse on 8 TUM
     # subsets), ties broken by position: the choice never depends on the order of the views
     keep = np.lexsort((xy[:, 1], xy[:, 0], -response))[: cfg.num_features]
     keep = keep[np.lexsort((keep, views[keep]))]  # by view (plain image first), then detection order
