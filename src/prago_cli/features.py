@@ -113,7 +113,7 @@ def _detect(gray: np.ndarray, cfg: FeaturesConfig) -> tuple[np.ndarray, ...]:
 
     ``xy`` are OpenCV pixel coordinates of this image (centres at integers) with SIFT's upscale offset
     removed (see :data:`SIFT_UPSCALE_OFFSET_PX`); ``size`` and ``angle_deg`` as OpenCV's keypoints have
-them (for asift mapped back to this image: size by the square root of the area change).
+    them (for asift mapped back to this image: size by the square root of the area change).
 
     ``asift`` runs SIFT on affine-warped copies of the image (:func:`_affine_views`) and maps each
     keypoint back through the inverse warp, the offset removed in the warped image where SIFT made it;
@@ -128,7 +128,7 @@ them (for asift mapped back to this image: size by the square root of the area c
         if desc is None or not kps:
             return _NO_KEYPOINTS
         xy = np.array([k.pt for k in kps], dtype=np.float64) - SIFT_UPSCALE_OFFSET_PX
-        return xy, np.array([k.size for k in kps]), np.array([k.angle for k in kps]), desc, _NO_KEYPOINTS[3], np.zeros(0, np.int64)
+        return (xy, np.array([k.size for k in kps]), np.array([k.angle for k in kps]), desc, *_NO_KEYPOINTS[4:])
     sift = cv2.SIFT_create(nfeatures=0, contrastThreshold=cfg.contrast_threshold, edgeThreshold=cfg.edge_threshold)
     parts = []
     for view, mask, A in _affine_views(gray, cfg.affine_tilts):
@@ -153,7 +153,8 @@ them (for asift mapped back to this image: size by the square root of the area c
     return _merge_views(xy[keep], size[keep], angle[keep], desc[keep], views[keep], cfg.affine_merge_px)
 
 
-def _merge_views(xy, size, angle, desc, views, radius_px: float):
+def _merge_views(xy: np.ndarray, size: np.ndarray, angle: np.ndarray, desc: np.ndarray, views: np.ndarray,
+                 radius_px: float) -> tuple[np.ndarray, ...]:
     """One keypoint per place: a keypoint of a later view within ``radius_px`` of a kept one (scales within
     2x) adds its descriptor to the kept keypoint (``extra``) instead of becoming a keypoint of its own.
 
