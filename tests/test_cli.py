@@ -228,14 +228,20 @@ def test_usage_error_exits_2(tmp_path):
     assert res.exit_code == 2
 
 
-def test_disconnected_view_graph_gives_one_model_per_component(tmp_path):
+def _two_far_pairs(tmp_path: Path) -> tuple[Path, list[str]]:
     names = sorted(json.loads((EXAMPLE / "boxes.json").read_text())["images"])
     images = tmp_path / "images"
     images.mkdir()
-    for k in (0, 1, 6, 7):  # two pairs of frames with no view in common
+    for k in (0, 1, 6, 7):  # two pairs of frames that SIFT finds no verified pair between
         shutil.copy(EXAMPLE / "images" / names[k], images / names[k])
+    return images, names
+
+
+def test_disconnected_view_graph_gives_one_model_per_component(tmp_path):
+    images, names = _two_far_pairs(tmp_path)
     out = tmp_path / "sparse"
-    res = invoke(["run", images, EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--attach-min-inliers", "0", "--json", "-q"])
+    res = invoke(["run", images, EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--attach-min-inliers", "0",
+                  "--features", "sift", "--json", "-q"])
     assert res.exit_code == 0, res.stderr
     summary = json.loads(res.stdout)
     assert summary["num_models"] == 2
@@ -244,6 +250,21 @@ def test_disconnected_view_graph_gives_one_model_per_component(tmp_path):
         rec = pycolmap.Reconstruction(str(out / str(k)))
         assert sorted(img.name for img in rec.images.values()) == expected
         assert rec.num_points3D() > 0
+
+
+def test_auto_features_join_what_sift_leaves_apart(tmp_path):
+    """The default ``--features auto``: affine-simulated SIFT on the pairs between the two parts finds
+    the verified pairs that join them, and the one model is right (against the ground truth)."""
+    images, _ = _two_far_pairs(tmp_path)
+    out = tmp_path / "sparse"
+    res = invoke(["run", images, EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--attach-min-inliers", "0", "--json", "-q"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["num_models"] == 1 and summary["num_registered"] == 4
+    assert summary["stats"]["affine_pass"]["pairs"] == 4 and summary["stats"]["affine_pass"]["pairs_improved"] >= 1
+    res = invoke(["eval", "--gt", EXAMPLE / "gt", out, "--json"])
+    ev = json.loads(res.stdout)
+    assert ev["rot_mean_deg"] < 5.0, ev["rot_mean_deg"]
 
 
 def test_database_and_bundle_adjust(tmp_path):

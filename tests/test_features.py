@@ -244,7 +244,7 @@ def test_keypoints_are_opencv_keypoints_plus_half(textured_pair):
     """prago pixels = OpenCV SIFT positions + 0.5 (pixel origin) - 0.25 (SIFT's upscaling offset)."""
     img, _, f1, _, _ = textured_pair
     cfg = FeaturesConfig()
-    sift = cv2.SIFT_create(nfeatures=cfg.max_num_features, contrastThreshold=cfg.contrast_threshold, edgeThreshold=cfg.edge_threshold)
+    sift = cv2.SIFT_create(nfeatures=cfg.num_features, contrastThreshold=cfg.contrast_threshold, edgeThreshold=cfg.edge_threshold)
     kps = sift.detect(img, None)
     xy = np.array([k.pt for k in kps], dtype=np.float64)
     assert len(xy) == len(f1)
@@ -447,3 +447,59 @@ def test_asift_matches_a_strongly_foreshortened_view(tmp_path):
         err = np.linalg.norm(_apply_h(H, fs[0].keypoints[m[:, 0]]) - fs[1].keypoints[m[:, 1]], axis=1)
         correct[method] = int(np.sum(err < 2.0))
     assert correct["asift"] > 3 * max(correct["sift"], 10), correct
+
+
+def _feats(xy, scales, desc=None):
+    from prago_cli.types import ImageFeatures
+
+    xy = np.asarray(xy, float)
+    n = len(xy)
+    d = np.eye(128, dtype=np.float32)[np.arange(n) % 128] if desc is None else desc
+    return ImageFeatures(xy, d, np.asarray(scales, np.float32), np.zeros(n, np.float32), np.full((n, 3), 7, np.uint8))
+
+
+def test_merge_affine_keeps_sift_keypoints_first_and_maps_every_affine_keypoint():
+    """SIFT keypoints keep their indices and positions; an affine keypoint within the radius and with a
+    scale within 2x is that keypoint, any other is appended."""
+    from prago_cli.features import merge_affine
+
+    plain = _feats([[10.0, 10.0], [50.0, 50.0], [90.0, 20.0]], [2.0, 2.0, 2.0])
+    affine = _feats([[10.4, 10.3], [50.0, 50.5], [90.0, 20.2], [200.0, 100.0], [90.5, 20.0]], [3.0, 5.0, 1.5, 2.0, 2.0])
+    up = merge_affine(plain, affine, radius_px=1.0)
+    # 0 -> 0; 1: scale 2.5x -> new; 2 -> 2; 3: far -> new; 4 -> 2 (two affine detections of one place)
+    np.testing.assert_array_equal(up.to_union, [0, 3, 2, 4, 2])
+    np.testing.assert_array_equal(up.union.keypoints[:3], plain.keypoints)
+    np.testing.assert_array_equal(up.union.keypoints[3:], affine.keypoints[[1, 3]])
+    np.testing.assert_array_equal(up.union.descriptors[3:], affine.descriptors[[1, 3]])
+    assert len(up.union.scales) == len(up.union.colors) == len(up.union.orientations) == 5
+    assert up.affine is affine
+
+
+def test_match_upgraded_pairs_maps_to_union_indices_and_keeps_keypoints_unique():
+    from prago_cli.features import AffineUpgrade, match_upgraded_pairs
+
+    rng = np.random.default_rng(3)
+    d = random_unit(rng, 6)
+    a = _feats(np.zeros((6, 2)), np.ones(6), d)
+    b = _feats(np.zeros((6, 2)), np.ones(6), d[[3, 0, 1, 2, 5, 4]])  # b's k is a's perm[k]
+    # in image 0 affine keypoints 4 and 5 are one union keypoint (7); image 1's map is a shift by 10
+    ups = {0: AffineUpgrade(a, a, np.array([2, 0, 1, 3, 7, 7])), 5: AffineUpgrade(b, b, np.arange(6) + 10)}
+    got = match_upgraded_pairs(ups, [(0, 5)])[(0, 5)]
+    direct = match_all_pairs([a, b])[(0, 1)]
+    assert len(direct) == 6
+    expect = [(ups[0].to_union[i], ups[5].to_union[j]) for i, j in direct]
+    first = {}
+    for u, v in expect:
+        first.setdefault(u, v)  # the union keypoint 7 keeps the match of affine keypoint 4
+    np.testing.assert_array_equal(got, sorted(first.items()))
+    assert len(np.unique(got[:, 0])) == len(got) == len(np.unique(got[:, 1])) == 5
+
+
+def test_auto_features_config():
+    cfg = FeaturesConfig(method="auto")
+    assert cfg.num_features == 8000 and cfg.affine().method == "asift" and cfg.affine().num_features == 3000
+    assert FeaturesConfig(method="auto", max_num_features=500).affine().num_features == 3000
+    assert FeaturesConfig(method="asift").num_features == 4000
+    assert FeaturesConfig(method="asift", max_num_features=500).num_features == 500
+    with pytest.raises(ValueError):
+        FeaturesConfig(method="surf")

@@ -137,3 +137,16 @@ def test_attach_tier_joins_what_is_still_apart_through_every_rough_pair():
     assert 4 in g.left_out
     off = build_view_graph(5, pairs, ViewGraphConfig(attach_min_inliers=0))
     assert off.attach_edges == [] and off.components == [[0, 1], [2, 3]]
+
+
+def test_pairs_between_parts_of_the_strong_tier():
+    from prago_cli.view_graph import pairs_between_parts
+
+    # strong: 0-1, 1-2 and 3-4; 2-3 weak, 4-5 failed; 6 not active
+    pairs = _pairs(_pair(0, 1, 50), _pair(1, 2, 40), _pair(3, 4, 80), _pair(2, 3, 20), _pair(4, 5, 90, status="ransac_failed"))
+    got = pairs_between_parts(7, pairs, ViewGraphConfig(strong_min_inliers=30), active=[0, 1, 2, 3, 4, 5])
+    parts = [{0, 1, 2}, {3, 4}, {5}]
+    expect = [(i, j) for i in range(6) for j in range(i + 1, 6) if not any(i in p and j in p for p in parts)]
+    assert got == expect
+    whole = _pairs(_pair(0, 1, 50), _pair(1, 2, 40))
+    assert pairs_between_parts(3, whole, ViewGraphConfig(strong_min_inliers=30)) == []

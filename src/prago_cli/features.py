@@ -2,17 +2,24 @@
 
 OpenCV SIFT with RootSIFT descriptors, optionally affine-simulated (``method="asift"``: SIFT also run
 on the image tilted by sqrt 2 and 2 in several directions, so that views 30-70 degrees apart still
-share matches), then for every image pair mutual nearest neighbours that pass Lowe's ratio
-test. Matching is one matrix product of unit RootSIFT descriptors per pair (the squared
+share matches; ``auto``, the default, does so only where SIFT falls short, see below), then for every
+image pair mutual nearest neighbours that pass Lowe's ratio test. Matching is one matrix product of unit RootSIFT descriptors per pair (the squared
 distance of unit vectors is ``2 - 2 cos``), which gives the same matches as ``cv2.BFMatcher`` and
 runs several times faster.
 
-Entry points: :func:`extract_features` and :func:`match_all_pairs`.
+``auto`` extracts and matches SIFT; the pipeline then calls :func:`upgrade_features` and
+:func:`match_upgraded_pairs` for the images and pairs between the parts of the view graph that SIFT's
+strong pairs leave apart (measured on the TUM subsets: the pairs 30-70 degrees apart, where SIFT finds
+0-10 correct matches and asift 10-30), so the precise SIFT matches stay wherever they suffice.
+
+Entry points: :func:`extract_features`, :func:`match_all_pairs`, :func:`upgrade_features`,
+:func:`match_upgraded_pairs`.
 """
 
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+import dataclasses
 from dataclasses import dataclass
 from itertools import combinations
 from typing import Callable
@@ -37,27 +44,39 @@ SIFT_UPSCALE_OFFSET_PX = 0.25
 
 @dataclass(frozen=True)
 class FeaturesConfig:
-    method: str = "sift"  # sift | asift (affine-simulated SIFT: wide viewpoint changes, slower)
-    max_num_features: int | None = None  # the strongest detections kept; None: 8000 for sift, 4000 for asift
+    # auto (SIFT, then asift only for the pairs between the parts SIFT leaves apart: see
+    # :func:`upgrade_features`) | sift | asift (affine-simulated SIFT everywhere: wide viewpoint changes, slower)
+    method: str = "auto"
+    max_num_features: int | None = None  # the strongest detections kept; None: 8000, asift 4000
+    # auto's affine pass: the strongest detections kept (under asift's 4000: it runs on top of SIFT's pass;
+    # on 7 TUM subsets 3000 placed as many cameras under 5 degrees as 4000, 1 s faster per 8 images)
+    affine_num_features: int = 3000
     contrast_threshold: float = 0.01  # below OpenCV's 0.04: low-texture indoor views need more keypoints
     edge_threshold: float = 10.0  # OpenCV default
     max_image_size: int = 1600  # longer side larger than this is downscaled for extraction (0: never)
     num_threads: int = 2  # images extracted in parallel
     affine_tilts: int = 3  # asift: tilts sqrt(2)^k, k < affine_tilts (1, sqrt 2, 2: 10 views)
+    affine_roll_step_deg: float = 72.0  # asift: rolls every affine_roll_step_deg / t degrees (ASIFT's 72)
     affine_merge_px: float = 1.0  # asift: detections this close (in the image SIFT ran on) are one keypoint
+    affine_max_pairs: int = 40  # auto: at most this many pairs (most putative matches first) get the affine pass
 
     def __post_init__(self) -> None:
-        if self.method not in ("sift", "asift"):
-            raise ValueError(f"unknown feature method {self.method!r} (sift or asift)")
-        if (self.max_num_features is not None and self.max_num_features < 1) or self.affine_tilts < 1:
-            raise ValueError("need max_num_features >= 1 and affine_tilts >= 1")
+        if self.method not in ("sift", "asift", "auto"):
+            raise ValueError(f"unknown feature method {self.method!r} (sift, asift or auto)")
+        if (self.max_num_features is not None and self.max_num_features < 1) or min(self.affine_tilts, self.affine_num_features) < 1 or self.affine_max_pairs < 0:
+            raise ValueError("need max_num_features, affine_num_features, affine_tilts >= 1 and affine_max_pairs >= 0")
 
     @property
     def num_features(self) -> int:
-        """``max_num_features`` or the method's default (asift: every detection costs matching time)."""
+        """``max_num_features`` or the method's default."""
         if self.max_num_features is not None:
             return self.max_num_features
-        return 8000 if self.method == "sift" else 4000
+        return 4000 if self.method == "asift" else 8000
+
+    def affine(self) -> "FeaturesConfig":
+        """The config of ``auto``'s affine pass: asift with ``affine_num_features`` (``max_num_features``
+        sets auto's SIFT pass)."""
+        return dataclasses.replace(self, method="asift", max_num_features=self.affine_num_features)
 
 
 @dataclass(frozen=True)
@@ -121,7 +140,7 @@ def _detect(gray: np.ndarray, cfg: FeaturesConfig) -> tuple[np.ndarray, ...]:
     (:func:`_merge_views`). ``cv2.AffineFeature`` does the same but maps keypoints back with a per-view bias
     (measured on blobs: 0.5 to 1.8 px), so it is not used.
     """
-    if cfg.method == "sift":
+    if cfg.method != "asift":  # sift, and auto's first pass
         sift = cv2.SIFT_create(nfeatures=cfg.num_features, contrastThreshold=cfg.contrast_threshold,
                                edgeThreshold=cfg.edge_threshold)
         kps, desc = sift.detectAndCompute(gray, None)
@@ -131,7 +150,7 @@ def _detect(gray: np.ndarray, cfg: FeaturesConfig) -> tuple[np.ndarray, ...]:
         return (xy, np.array([k.size for k in kps]), np.array([k.angle for k in kps]), desc, *_NO_KEYPOINTS[4:])
     sift = cv2.SIFT_create(nfeatures=0, contrastThreshold=cfg.contrast_threshold, edgeThreshold=cfg.edge_threshold)
     parts = []
-    for view, mask, A in _affine_views(gray, cfg.affine_tilts):
+    for view, mask, A in _affine_views(gray, cfg.affine_tilts, cfg.affine_roll_step_deg):
         kps, desc = sift.detectAndCompute(view, mask)
         if desc is None or not kps:
             continue
@@ -183,11 +202,11 @@ def _merge_views(xy: np.ndarray, size: np.ndarray, angle: np.ndarray, desc: np.n
     return xy[kept], size[kept], angle[kept], desc[kept], desc[e_rows], e_owner
 
 
-def _affine_views(gray: np.ndarray, num_tilts: int):
+def _affine_views(gray: np.ndarray, num_tilts: int, roll_step_deg: float = 72.0):
     """The simulated views of ASIFT (Morel and Yu 2009): yields ``(view, mask, A)``, ``A`` (2, 3) mapping
     OpenCV pixel coordinates of ``gray`` to the view's.
 
-    Tilts ``t = sqrt(2)^k`` for ``k < num_tilts``; for each, rolls ``phi`` in steps of 72 / t degrees
+    Tilts ``t = sqrt(2)^k`` for ``k < num_tilts``; for each, rolls ``phi`` in steps of ``roll_step_deg`` / t degrees
     below 180. A view rotates the image by ``phi`` (into its bounding box), blurs along x with
     ``sigma = 0.8 sqrt(t^2 - 1)`` and subsamples x by ``t``. Both warps are ``cv2.warpAffine`` with an
     explicit matrix in OpenCV coordinates, so ``A`` is exact.
@@ -198,7 +217,7 @@ def _affine_views(gray: np.ndarray, num_tilts: int):
     corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
     for k in range(1, num_tilts):
         t = np.sqrt(2.0) ** k
-        step = 72.0 / t
+        step = roll_step_deg / t
         for phi in step * np.arange(int(np.ceil(180.0 / step - 1e-6))):  # below 180 (sqrt(2)^2 is 2 + 4e-16)
             c, s = np.cos(np.deg2rad(phi)), np.sin(np.deg2rad(phi))
             R = np.array([[c, -s], [s, c]])
@@ -301,4 +320,86 @@ def match_all_pairs(
             out[p] = m
             if progress:
                 progress("matching", k + 1, len(todo))
+    return out
+
+
+@dataclass
+class AffineUpgrade:
+    """One image after ``auto``'s affine pass.
+
+    ``union`` replaces the image's features: its SIFT keypoints first and unchanged (matches and inliers
+    found so far keep their indices), then the affine keypoints that are none of them. ``affine`` holds
+    the asift features that the upgraded pairs are matched with, and ``to_union`` (len(affine),) the index
+    of each of its keypoints in ``union``.
+    """
+
+    union: ImageFeatures
+    affine: ImageFeatures
+    to_union: np.ndarray
+
+
+def merge_affine(plain: ImageFeatures, affine: ImageFeatures, radius_px: float) -> AffineUpgrade:
+    """Add ``affine``'s keypoints to ``plain``'s: one within ``radius_px`` of a plain keypoint with a scale
+    within 2x is that keypoint (the rule of :func:`_merge_views`, so one scene point stays one keypoint of
+    the image); the others are appended."""
+    from scipy.spatial import cKDTree
+
+    to_union = np.full(len(affine), -1, dtype=np.int64)
+    if len(plain) and len(affine):
+        dist, nn = cKDTree(plain.keypoints).query(affine.keypoints, k=1, distance_upper_bound=radius_px)
+        hit = np.flatnonzero(np.isfinite(dist))
+        ratio = affine.scales[hit] / np.maximum(plain.scales[nn[hit]], 1e-9)
+        same = hit[(ratio > 0.5) & (ratio < 2.0)]
+        to_union[same] = nn[same]
+    new = np.flatnonzero(to_union < 0)
+    to_union[new] = len(plain) + np.arange(len(new))
+    union = ImageFeatures(
+        keypoints=np.concatenate([plain.keypoints, affine.keypoints[new]]),
+        descriptors=np.concatenate([plain.descriptors, affine.descriptors[new]]),
+        scales=np.concatenate([plain.scales, affine.scales[new]]),
+        orientations=np.concatenate([plain.orientations, affine.orientations[new]]),
+        colors=np.concatenate([plain.colors, affine.colors[new]]),
+        extra_descriptors=plain.extra_descriptors, extra_keypoint=plain.extra_keypoint,
+    )
+    return AffineUpgrade(union, affine, to_union)
+
+
+def upgrade_features(
+    images: list[ImageInfo], plain: list[ImageFeatures], cfg: FeaturesConfig = FeaturesConfig(method="auto"),
+    progress: Progress | None = None,
+) -> list[AffineUpgrade]:
+    """``auto``'s affine pass for some images: asift features (:meth:`FeaturesConfig.affine`) merged into
+    each image's SIFT features (:func:`merge_affine`), in image order."""
+    acfg = cfg.affine()
+    out: list[AffineUpgrade] = []
+    with ThreadPoolExecutor(max_workers=max(1, cfg.num_threads)) as pool:
+        for k, (im, p, a) in enumerate(zip(images, plain, pool.map(lambda im: extract_one(im, acfg), images))):
+            # the merge radius holds in the image SIFT ran on; keypoints are in the full image's pixels
+            longer = max(im.width, im.height)
+            scale = longer / cfg.max_image_size if cfg.max_image_size and longer > cfg.max_image_size else 1.0
+            out.append(merge_affine(p, a, cfg.affine_merge_px * scale))
+            if progress:
+                progress("features", k + 1, len(images))
+    return out
+
+
+def match_upgraded_pairs(
+    upgrades: dict[int, AffineUpgrade], pairs: list[tuple[int, int]], cfg: MatchingConfig = MatchingConfig(),
+    progress: Progress | None = None,
+) -> dict[tuple[int, int], np.ndarray]:
+    """Matches of ``pairs`` (both images upgraded) from their asift features, as indices of the union
+    keypoints. Where two affine keypoints became one union keypoint, the match of the first is kept, so
+    every keypoint appears at most once per pair."""
+    if not pairs:
+        return {}
+    index = {k: n for n, k in enumerate(sorted(upgrades))}
+    feats = [upgrades[k].affine for k in sorted(upgrades)]
+    local = match_all_pairs(feats, cfg, pairs=[(index[i], index[j]) for i, j in pairs], progress=progress)
+    out: dict[tuple[int, int], np.ndarray] = {}
+    for i, j in sorted(pairs):
+        m = local[(index[i], index[j])]
+        m = np.stack([upgrades[i].to_union[m[:, 0]], upgrades[j].to_union[m[:, 1]]], axis=1)
+        for col in (0, 1):
+            m = m[np.sort(np.unique(m[:, col], return_index=True)[1])]
+        out[(i, j)] = m[np.argsort(m[:, 0], kind="stable")]
     return out

@@ -20,7 +20,7 @@ import numpy as np
 from prago_cli import __version__
 from prago_cli.config import RunConfig
 from prago_cli.errors import InputError, NoReconstructionError
-from prago_cli.features import extract_features, match_all_pairs
+from prago_cli.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.io.boxes import load_boxes
 from prago_cli.io.cameras import resolve_cameras
@@ -30,7 +30,7 @@ from prago_cli.translation_averaging import average_translations, edge_direction
 from prago_cli.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
 from prago_cli.two_view import estimate_all_pairs, normalise_keypoints, translation_given_rotation
 from prago_cli.types import CameraSpec, ImageBoxes, ImageFeatures, ImageInfo, ModelResult, PairGeometry, RunResult
-from prago_cli.view_graph import _UnionFind, build_view_graph, edge_arrays
+from prago_cli.view_graph import _UnionFind, build_view_graph, edge_arrays, pairs_between_parts
 
 Progress = Callable[[str, int, int], None]
 
@@ -371,11 +371,16 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
         matches = match_all_pairs(features, cfg.matching, pairs=pair_list, progress=progress)
     with timer.stage("two_view"):
         pairs = estimate_all_pairs(cameras, features, matches, boxes, cfg.two_view, cfg.box_association, cfg.num_threads, cfg.seed, progress)
+    affine_pass = None
+    if cfg.features.method == "auto":
+        features, matches, pairs, affine_pass = _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg, timer, progress)
     with timer.stage("view_graph"):
         graph = build_view_graph(len(images), pairs, cfg.view_graph, active=active)
         for k, reason in graph.left_out.items():
             left_out[images[k].name] = reason
     counts = _counts(images, active, features, matches, pairs, graph)
+    if affine_pass is not None:
+        counts["affine_pass"] = affine_pass
     normalised = [normalise_keypoints(cameras[k], features[k].keypoints) if k in set(active) else np.zeros((0, 2)) for k in range(len(images))]
     nets, cfg, net_notes = _load_networks(cfg, len(active), preload)
     warnings += net_notes
@@ -416,6 +421,41 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
         images=images, cameras=cameras, features=features, pairs=pairs, models=models, left_out=left_out,
         stats=counts, timings=timer.timings, config=cfg.to_dict(), warnings=warnings,
     )
+
+
+def _better(new: PairGeometry, old: PairGeometry) -> bool:
+    """A pair's re-estimate replaces the first one when it is a candidate edge that the first is not, or has
+    more inliers at the same status (a ``few_inliers`` pair can still attach cameras)."""
+    rank = {"ok": 2, "few_inliers": 1}
+    return (rank.get(new.status, 0), new.num_inliers) > (rank.get(old.status, 0), old.num_inliers)
+
+
+def _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg: RunConfig, timer: _Timer, progress):
+    """``--features auto``: asift for the images of the pairs between the parts that SIFT's strong pairs
+    leave apart (:func:`~prago_cli.view_graph.pairs_between_parts`; at most ``affine_max_pairs``, most
+    putative matches first), those pairs re-matched and re-estimated, and each re-estimate kept where it is
+    better supported (:func:`_better`). Returns (features, matches, pairs, what the pass did: for the stats)."""
+    todo = pairs_between_parts(len(images), pairs, cfg.view_graph, active=active)
+    if not todo:
+        return features, matches, pairs, {"pairs": 0, "images": 0, "pairs_improved": 0}
+    todo = sorted(sorted(todo, key=lambda p: (-len(matches[p]), p))[: cfg.features.affine_max_pairs])
+    upgraded = sorted({k for p in todo for k in p})
+    with timer.stage("features"):
+        ups = upgrade_features([images[k] for k in upgraded], [features[k] for k in upgraded], cfg.features, progress)
+    features = list(features)
+    for k, u in zip(upgraded, ups):
+        features[k] = u.union  # SIFT keypoints first and unchanged: the other pairs' matches stay valid
+    with timer.stage("matching"):
+        new_matches = match_upgraded_pairs(dict(zip(upgraded, ups)), todo, cfg.matching, progress)
+    with timer.stage("two_view"):
+        new_pairs = estimate_all_pairs(cameras, features, new_matches, boxes, cfg.two_view, cfg.box_association, cfg.num_threads, cfg.seed, progress)
+    matches, pairs = dict(matches), dict(pairs)
+    improved = 0
+    for p in todo:
+        if _better(new_pairs[p], pairs[p]):
+            matches[p], pairs[p] = new_matches[p], new_pairs[p]
+            improved += 1
+    return features, matches, pairs, {"pairs": len(todo), "images": len(upgraded), "pairs_improved": improved}
 
 
 def _bundle_adjust(models, images, cameras, features, pairs, matches, normalised, cfg: RunConfig):

@@ -126,6 +126,23 @@ def build_view_graph(
     return ViewGraph(edges=edges, components=comps, weak_edges=weak_edges, attach_edges=attach_edges, left_out=left_out)
 
 
+def pairs_between_parts(
+    n: int, pairs: dict[tuple[int, int], PairGeometry], cfg: ViewGraphConfig = ViewGraphConfig(),
+    active: list[int] | None = None,
+) -> list[tuple[int, int]]:
+    """The pairs whose images the strong tier of :func:`build_view_graph` leaves in different parts
+    (empty when it holds every ``active`` image together), in pair order: the pairs that weak and attach
+    edges would otherwise decide on a handful of inliers."""
+    active = list(range(n)) if active is None else sorted(active)
+    act = set(active)
+    strong = [p for p, g in pairs.items() if g.status == "ok" and g.num_inliers >= cfg.strong_min_inliers
+              and g.i in act and g.j in act]
+    uf = _UnionFind(n)
+    for i, j in strong:
+        uf.union(i, j)
+    return [(i, j) for a, i in enumerate(active) for j in active[a + 1:] if uf.find(i) != uf.find(j)]
+
+
 def edge_arrays(
     component: list[int], edges: list[tuple[int, int]], pairs: dict[tuple[int, int], PairGeometry]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
