@@ -257,9 +257,10 @@ def test_auto_features_join_what_sift_leaves_apart(tmp_path):
     the verified pairs that join them, and the one model is right (against the ground truth)."""
     images, _ = _two_far_pairs(tmp_path)
     out = tmp_path / "sparse"
-    res = invoke(["run", images, EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--attach-min-inliers", "0", "--json", "-q"])
+    res = invoke(["run", images, EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--attach-min-inliers", "0", "--json"])
     assert res.exit_code == 0, res.stderr
-    summary = json.loads(res.stdout)
+    summary = json.loads(res.stdout)  # the log goes to stderr
+    assert "affine-simulated SIFT on the 4 pairs between the parts" in res.stderr
     assert summary["num_models"] == 1 and summary["num_registered"] == 4
     assert summary["stats"]["affine_pass"]["pairs"] == 4 and summary["stats"]["affine_pass"]["pairs_improved"] >= 1
     res = invoke(["eval", "--gt", EXAMPLE / "gt", out, "--json"])

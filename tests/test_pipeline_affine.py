@@ -85,7 +85,7 @@ def test_affine_pass_takes_the_pairs_between_parts_and_keeps_the_rest(example):
         if p not in replaced:
             assert new_matches[p] is matches[p]
         else:
-            assert _better(new_pairs[p], pairs[p])
+            assert _better(new_pairs[p], pairs[p], cfg.view_graph.strong_min_inliers)
     # the pass's answer is deterministic
     again = _affine_pass(images, cameras, boxes, features, matches, pairs, list(range(len(images))), cfg, _Timer(None), None)
     assert again[3] == stats and all(np.array_equal(again[1][p], new_matches[p]) for p in pairs)
@@ -104,8 +104,9 @@ def _geom(status: str, inliers: int) -> PairGeometry:
     return g
 
 
-def test_better_prefers_a_candidate_then_more_inliers():
-    assert _better(_geom("ok", 20), _geom("few_inliers", 40))
-    assert _better(_geom("few_inliers", 8), _geom("few_boxes", 0))
-    assert _better(_geom("ok", 41), _geom("ok", 40)) and not _better(_geom("ok", 40), _geom("ok", 40))
-    assert not _better(_geom("few_boxes", 0), _geom("ransac_failed", 0))
+def test_better_prefers_a_candidate_then_more_inliers_and_keeps_strong_edges():
+    assert _better(_geom("ok", 20), _geom("few_inliers", 40), 30)
+    assert _better(_geom("few_inliers", 8), _geom("few_boxes", 0), 30)
+    assert _better(_geom("ok", 29), _geom("ok", 28), 30) and not _better(_geom("ok", 28), _geom("ok", 28), 30)
+    assert not _better(_geom("few_boxes", 0), _geom("ransac_failed", 0), 30)
+    assert not _better(_geom("ok", 90), _geom("ok", 30), 30)  # a strong first estimate stays

@@ -150,3 +150,22 @@ def test_pairs_between_parts_of_the_strong_tier():
     assert got == expect
     whole = _pairs(_pair(0, 1, 50), _pair(1, 2, 40))
     assert pairs_between_parts(3, whole, ViewGraphConfig(strong_min_inliers=30)) == []
+
+
+def test_pairs_between_parts_does_not_trust_a_weak_single_link():
+    from prago_cli.view_graph import pairs_between_parts
+
+    # two triangles joined only by 2-3 (35 inliers); camera 6 hangs on 5-6 (200 inliers)
+    pairs = _pairs(_pair(0, 1, 50), _pair(1, 2, 50), _pair(0, 2, 50), _pair(2, 3, 35),
+                   _pair(3, 4, 80), _pair(4, 5, 80), _pair(3, 5, 80), _pair(5, 6, 200))
+    cfg = ViewGraphConfig(strong_min_inliers=30)
+
+    def between(*parts):
+        return [(i, j) for i in range(7) for j in range(i + 1, 7) if not any(i in p and j in p for p in parts)]
+
+    assert pairs_between_parts(7, pairs, cfg) == []
+    assert pairs_between_parts(7, pairs, cfg, bridge_min_inliers=60) == between({0, 1, 2}, {3, 4, 5, 6})
+    assert pairs_between_parts(7, pairs, cfg, bridge_min_inliers=300) == between({0, 1, 2}, {3, 4, 5}, {6})
+    # 2-3 stops being a bridge once a second link (1-4) checks it
+    pairs[(1, 4)] = _pair(1, 4, 40)
+    assert pairs_between_parts(7, pairs, cfg, bridge_min_inliers=60) == []

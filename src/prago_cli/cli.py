@@ -234,6 +234,10 @@ def _render_run(console, result, summary: dict, output: Path, verbose: int) -> N
         f"{s['num_images']} images ({s['num_images_with_boxes']} with boxes), {s['num_pairs']} pairs, "
         f"{s['num_candidate_edges']} passed box matching and the 5-point check, {s['num_edges']} edges in the view graph"
     )
+    affine = s.get("affine_pass") or {}
+    if affine.get("pairs"):
+        console.print(f"affine-simulated SIFT on the {affine['pairs']} pairs between the parts SIFT left apart "
+                      f"({affine['images']} images): {affine['pairs_improved']} better estimates")
     table = Table(title=None, show_edge=False)
     for col in ("model", "images", "points3D", "track length", "reproj. error (px)"):
         table.add_column(col, justify="right")

@@ -3,9 +3,9 @@
 OpenCV SIFT with RootSIFT descriptors, optionally affine-simulated (``method="asift"``: SIFT also run
 on the image tilted by sqrt 2 and 2 in several directions, so that views 30-70 degrees apart still
 share matches; ``auto``, the default, does so only where SIFT falls short, see below), then for every
-image pair mutual nearest neighbours that pass Lowe's ratio test. Matching is one matrix product of unit RootSIFT descriptors per pair (the squared
-distance of unit vectors is ``2 - 2 cos``), which gives the same matches as ``cv2.BFMatcher`` and
-runs several times faster.
+image pair mutual nearest neighbours that pass Lowe's ratio test. Matching is one matrix product of
+unit RootSIFT descriptors per pair (the squared distance of unit vectors is ``2 - 2 cos``), which gives
+the same matches as ``cv2.BFMatcher`` and runs several times faster.
 
 ``auto`` extracts and matches SIFT; the pipeline then calls :func:`upgrade_features` and
 :func:`match_upgraded_pairs` for the images and pairs between the parts of the view graph that SIFT's
@@ -59,12 +59,14 @@ class FeaturesConfig:
     affine_roll_step_deg: float = 72.0  # asift: rolls every affine_roll_step_deg / t degrees (ASIFT's 72)
     affine_merge_px: float = 1.0  # asift: detections this close (in the image SIFT ran on) are one keypoint
     affine_max_pairs: int = 40  # auto: at most this many pairs (most putative matches first) get the affine pass
+    # auto: a strong pair with fewer inliers that alone links two parts does not hold them together (0: any does)
+    affine_bridge_min_inliers: int = 60
 
     def __post_init__(self) -> None:
         if self.method not in ("sift", "asift", "auto"):
             raise ValueError(f"unknown feature method {self.method!r} (sift, asift or auto)")
-        if (self.max_num_features is not None and self.max_num_features < 1) or min(self.affine_tilts, self.affine_num_features) < 1 or self.affine_max_pairs < 0:
-            raise ValueError("need max_num_features, affine_num_features, affine_tilts >= 1 and affine_max_pairs >= 0")
+        if (self.max_num_features is not None and self.max_num_features < 1) or min(self.affine_tilts, self.affine_num_features) < 1 or min(self.affine_max_pairs, self.affine_bridge_min_inliers) < 0:
+            raise ValueError("need max_num_features, affine_num_features, affine_tilts >= 1 and affine_max_pairs, affine_bridge_min_inliers >= 0")
 
     @property
     def num_features(self) -> int:
@@ -365,7 +367,7 @@ def merge_affine(plain: ImageFeatures, affine: ImageFeatures, radius_px: float) 
 
 
 def upgrade_features(
-    images: list[ImageInfo], plain: list[ImageFeatures], cfg: FeaturesConfig = FeaturesConfig(method="auto"),
+    images: list[ImageInfo], plain: list[ImageFeatures], cfg: FeaturesConfig = FeaturesConfig(),
     progress: Progress | None = None,
 ) -> list[AffineUpgrade]:
     """``auto``'s affine pass for some images: asift features (:meth:`FeaturesConfig.affine`) merged into

@@ -423,19 +423,25 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
     )
 
 
-def _better(new: PairGeometry, old: PairGeometry) -> bool:
+def _better(new: PairGeometry, old: PairGeometry, strong_min_inliers: int) -> bool:
     """A pair's re-estimate replaces the first one when it is a candidate edge that the first is not, or has
-    more inliers at the same status (a ``few_inliers`` pair can still attach cameras)."""
+    more inliers at the same status (a ``few_inliers`` pair can still attach cameras). A first estimate
+    that is a strong edge (a weak single link, see :func:`_affine_pass`) is kept: SIFT's matches are the
+    more precise, and the pass's other pairs between the parts now check it through cycles (replacing
+    them measured worse: TUM median 0.67 against 0.56 degrees over the 20 subsets, seed 1)."""
+    if old.status == "ok" and old.num_inliers >= strong_min_inliers:
+        return False
     rank = {"ok": 2, "few_inliers": 1}
     return (rank.get(new.status, 0), new.num_inliers) > (rank.get(old.status, 0), old.num_inliers)
 
 
 def _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg: RunConfig, timer: _Timer, progress):
     """``--features auto``: asift for the images of the pairs between the parts that SIFT's strong pairs
-    leave apart (:func:`~prago_cli.view_graph.pairs_between_parts`; at most ``affine_max_pairs``, most
+    leave apart, a single strong link of under ``affine_bridge_min_inliers`` inliers not counting
+    (:func:`~prago_cli.view_graph.pairs_between_parts`; at most ``affine_max_pairs``, most
     putative matches first), those pairs re-matched and re-estimated, and each re-estimate kept where it is
     better supported (:func:`_better`). Returns (features, matches, pairs, what the pass did: for the stats)."""
-    todo = pairs_between_parts(len(images), pairs, cfg.view_graph, active=active)
+    todo = pairs_between_parts(len(images), pairs, cfg.view_graph, active=active, bridge_min_inliers=cfg.features.affine_bridge_min_inliers)
     if not todo:
         return features, matches, pairs, {"pairs": 0, "images": 0, "pairs_improved": 0}
     todo = sorted(sorted(todo, key=lambda p: (-len(matches[p]), p))[: cfg.features.affine_max_pairs])
@@ -452,7 +458,7 @@ def _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg: 
     matches, pairs = dict(matches), dict(pairs)
     improved = 0
     for p in todo:
-        if _better(new_pairs[p], pairs[p]):
+        if _better(new_pairs[p], pairs[p], cfg.view_graph.strong_min_inliers):
             matches[p], pairs[p] = new_matches[p], new_pairs[p]
             improved += 1
     return features, matches, pairs, {"pairs": len(todo), "images": len(upgraded), "pairs_improved": improved}

@@ -128,18 +128,34 @@ def build_view_graph(
 
 def pairs_between_parts(
     n: int, pairs: dict[tuple[int, int], PairGeometry], cfg: ViewGraphConfig = ViewGraphConfig(),
-    active: list[int] | None = None,
+    active: list[int] | None = None, bridge_min_inliers: int = 0,
 ) -> list[tuple[int, int]]:
     """The pairs whose images the strong tier of :func:`build_view_graph` leaves in different parts
     (empty when it holds every ``active`` image together), in pair order: the pairs that weak and attach
-    edges would otherwise decide on a handful of inliers."""
+    edges would otherwise decide on a handful of inliers.
+
+    A strong edge with fewer than ``bridge_min_inliers`` inliers that is the only link between two parts
+    (a bridge: no cycle checks it) does not hold them together here: such single links are where a wrong
+    pose with 30-60 inliers decides how two parts sit (TUM subset g017, seed 1: one 32-inlier pair 10
+    degrees off)."""
     active = list(range(n)) if active is None else sorted(active)
     act = set(active)
     strong = [p for p, g in pairs.items() if g.status == "ok" and g.num_inliers >= cfg.strong_min_inliers
               and g.i in act and g.j in act]
-    uf = _UnionFind(n)
-    for i, j in strong:
-        uf.union(i, j)
+
+    def parts(edges: list[tuple[int, int]]) -> _UnionFind:
+        uf = _UnionFind(n)
+        for i, j in edges:
+            uf.union(i, j)
+        return uf
+
+    if bridge_min_inliers > 0:
+        n_parts = len({parts(strong).find(k) for k in active})
+        # removing a bridge leaves the others bridges (it lies on no cycle): test each against all strong
+        weak_bridges = {e for e in strong if pairs[e].num_inliers < bridge_min_inliers
+                        and len({parts([f for f in strong if f != e]).find(k) for k in active}) > n_parts}
+        strong = [e for e in strong if e not in weak_bridges]
+    uf = parts(strong)
     return [(i, j) for a, i in enumerate(active) for j in active[a + 1:] if uf.find(i) != uf.find(j)]
 
 
