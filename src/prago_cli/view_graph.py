@@ -142,21 +142,14 @@ def pairs_between_parts(
     act = set(active)
     strong = [p for p, g in pairs.items() if g.status == "ok" and g.num_inliers >= cfg.strong_min_inliers
               and g.i in act and g.j in act]
-
-    def parts(edges: list[tuple[int, int]]) -> _UnionFind:
-        uf = _UnionFind(n)
-        for i, j in edges:
-            uf.union(i, j)
-        return uf
-
     if bridge_min_inliers > 0:
-        n_parts = len({parts(strong).find(k) for k in active})
+        n_parts = len(_components(n, strong))
         # removing a bridge leaves the others bridges (it lies on no cycle): test each against all strong
         weak_bridges = {e for e in strong if pairs[e].num_inliers < bridge_min_inliers
-                        and len({parts([f for f in strong if f != e]).find(k) for k in active}) > n_parts}
+                        and len(_components(n, [f for f in strong if f != e])) > n_parts}
         strong = [e for e in strong if e not in weak_bridges]
-    uf = parts(strong)
-    return [(i, j) for a, i in enumerate(active) for j in active[a + 1:] if uf.find(i) != uf.find(j)]
+    part = {k: c for c, comp in enumerate(_components(n, strong)) for k in comp}
+    return [(i, j) for a, i in enumerate(active) for j in active[a + 1:] if part[i] != part[j]]
 
 
 def edge_arrays(
