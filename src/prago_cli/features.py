@@ -18,8 +18,9 @@ Entry points: :func:`extract_features`, :func:`match_all_pairs`, :func:`upgrade_
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import combinations
 from typing import Callable
@@ -240,12 +241,26 @@ def _affine_views(gray: np.ndarray, num_tilts: int, roll_step_deg: float = 72.0)
             yield view, mask, A
 
 
+@contextmanager
+def _images_in_parallel(num_threads: int):
+    """While images are extracted ``num_threads`` at a time, OpenCV's own threads are turned off (and
+    restored after): two images at once with one OpenCV thread each measured 10 % faster than with two
+    each for the affine pass on 2 cores (4.1 against 4.6 s for 8 images), the same for SIFT alone."""
+    before = cv2.getNumThreads()
+    if num_threads > 1:
+        cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
 def extract_features(
     images: list[ImageInfo], cfg: FeaturesConfig = FeaturesConfig(), progress: Progress | None = None
 ) -> list[ImageFeatures]:
     """Extract features of every image, in image order (deterministic)."""
     out: list[ImageFeatures | None] = [None] * len(images)
-    with ThreadPoolExecutor(max_workers=max(1, cfg.num_threads)) as pool:
+    with _images_in_parallel(cfg.num_threads), ThreadPoolExecutor(max_workers=max(1, cfg.num_threads)) as pool:
         futures = [pool.submit(extract_one, im, cfg) for im in images]
         for k, fut in enumerate(futures):
             out[k] = fut.result()
@@ -374,7 +389,7 @@ def upgrade_features(
     each image's SIFT features (:func:`merge_affine`), in image order."""
     acfg = cfg.affine()
     out: list[AffineUpgrade] = []
-    with ThreadPoolExecutor(max_workers=max(1, cfg.num_threads)) as pool:
+    with _images_in_parallel(cfg.num_threads), ThreadPoolExecutor(max_workers=max(1, cfg.num_threads)) as pool:
         for k, (im, p, a) in enumerate(zip(images, plain, pool.map(lambda im: extract_one(im, acfg), images))):
             # the merge radius holds in the image SIFT ran on; keypoints are in the full image's pixels
             longer = max(im.width, im.height)
