@@ -382,11 +382,9 @@ def test_merge_views_rule():
                    [70.3, 70.0], [12.0, 10.0]])                # view 2: merges into the view-1 keypoint; 1.8 px: new
     size = np.array([2.0, 2.0, 4.0, 2.5, 4.0, 12.0, 3.0, 3.0, 2.0])
     views = np.array([0, 0, 0, 1, 1, 1, 1, 2, 2])
-    desc = np.arange(9, dtype=np.float32)[:, None] * np.ones((1, 128), np.float32)
-    kxy, ksize, _, kdesc, edesc, eowner = _merge_views(xy, size, np.zeros(9), desc, views, 1.0)
-    np.testing.assert_array_equal(kxy, xy[[0, 1, 2, 5, 6, 8]])
-    np.testing.assert_array_equal(kdesc[:, 0], [0, 1, 2, 5, 6, 8])
-    np.testing.assert_array_equal(edesc[:, 0], [3, 4, 7])
+    kept, extra, eowner = _merge_views(xy, size, views, 1.0)
+    np.testing.assert_array_equal(kept, [0, 1, 2, 5, 6, 8])
+    np.testing.assert_array_equal(extra, [3, 4, 7])
     # 3 -> keypoint 1 (the nearer of 0 and 1), 4 -> 2, 7 -> the keypoint made from detection 6 (index 4)
     np.testing.assert_array_equal(eowner, [1, 2, 4])
 
@@ -503,3 +501,29 @@ def test_auto_features_config():
     assert FeaturesConfig(method="asift", max_num_features=500).num_features == 500
     with pytest.raises(ValueError):
         FeaturesConfig(method="surf")
+
+
+def test_affine_pass_reuses_the_sift_pass_as_its_unwarped_view(textured_pair):
+    """Given the image's SIFT features (with responses), asift skips the unwarped view and gets the same
+    keypoints and descriptors as when it runs SIFT on it itself; without responses it runs it."""
+    import dataclasses
+
+    path = textured_pair[4] / "a.png"
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    info = ImageInfo("a.png", path, img.shape[1], img.shape[0])
+    cfg = FeaturesConfig(method="auto")
+    plain = extract_one(info, cfg)
+    assert plain.responses.shape == (len(plain),) and np.all(plain.responses > 0)
+    own = extract_one(info, cfg.affine())
+    reused = extract_one(info, cfg.affine(), plain)
+    np.testing.assert_allclose(reused.keypoints, own.keypoints, atol=1e-9)
+    np.testing.assert_allclose(reused.descriptors, own.descriptors, atol=1e-6)
+    np.testing.assert_array_equal(reused.extra_keypoint, own.extra_keypoint)
+    np.testing.assert_allclose(reused.extra_descriptors, own.extra_descriptors, atol=1e-6)
+    np.testing.assert_allclose(reused.responses, own.responses)
+    # a wrong stand-in is used when given (so the test above compares something): shifted keypoints show up
+    moved = dataclasses.replace(plain, keypoints=plain.keypoints + 3.0)
+    got = extract_one(info, cfg.affine(), moved).keypoints
+    assert got.shape != own.keypoints.shape or not np.allclose(got, own.keypoints)
+    no_resp = dataclasses.replace(moved, responses=np.zeros(0, np.float32))
+    np.testing.assert_allclose(extract_one(info, cfg.affine(), no_resp).keypoints, own.keypoints, atol=1e-9)

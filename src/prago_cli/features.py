@@ -28,7 +28,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from prago_cli.io.conventions import opencv_to_colmap_pixels
+from prago_cli.io.conventions import colmap_to_opencv_pixels, opencv_to_colmap_pixels
 from prago_cli.io.images import read_image
 from prago_cli.types import ImageFeatures, ImageInfo
 
@@ -96,8 +96,12 @@ def _root_sift(desc: np.ndarray) -> np.ndarray:
     return np.sqrt(desc, out=desc)
 
 
-def extract_one(image: ImageInfo, cfg: FeaturesConfig) -> ImageFeatures:
-    """SIFT keypoints (prago pixels) and RootSIFT descriptors of one image."""
+def extract_one(image: ImageInfo, cfg: FeaturesConfig, plain: ImageFeatures | None = None) -> ImageFeatures:
+    """SIFT keypoints (prago pixels) and RootSIFT descriptors of one image.
+
+    ``plain``: with ``asift``, this image's SIFT features from the same settings (``auto``'s first pass, with
+    their responses): they stand for the unwarped view, which is then not run again (a fifth of the time).
+    """
     gray, rgb = read_image(image.path)
     h, w = gray.shape
     if cfg.max_image_size and max(h, w) > cfg.max_image_size:
@@ -108,7 +112,14 @@ def extract_one(image: ImageInfo, cfg: FeaturesConfig) -> ImageFeatures:
     # each side is rounded on its own: scale the axes separately
     sx = gray_small.shape[1] / float(w)
     sy = gray_small.shape[0] / float(h)
-    xy_small, size, angle_deg, desc, extra_desc, extra_kp = _detect(gray_small, cfg)
+    view0 = None
+    if plain is not None and cfg.method == "asift" and len(plain.responses) == len(plain):
+        # back to the detections as SIFT made them in ``gray_small`` (the inverse of the mapping below);
+        # the square of a RootSIFT descriptor is its SIFT descriptor up to scale, which RootSIFT ignores
+        xy0 = (colmap_to_opencv_pixels(plain.keypoints) + 0.5) * np.array([sx, sy]) - 0.5
+        view0 = (xy0, plain.scales.astype(np.float64) * 0.5 * (sx + sy), np.rad2deg(plain.orientations.astype(np.float64)) % 360.0,
+                 np.square(plain.descriptors), plain.responses.astype(np.float64))
+    xy_small, size, angle_deg, desc, response, extra_desc, extra_kp = _detect(gray_small, cfg, view0)
     if len(xy_small) == 0:
         return ImageFeatures(
             keypoints=np.zeros((0, 2)), descriptors=np.zeros((0, 128), np.float32),
@@ -122,16 +133,17 @@ def extract_one(image: ImageInfo, cfg: FeaturesConfig) -> ImageFeatures:
     xi = np.clip(np.round(xy_cv[:, 0]).astype(int), 0, w - 1)
     yi = np.clip(np.round(xy_cv[:, 1]).astype(int), 0, h - 1)
     colors = rgb[yi, xi].astype(np.uint8)
-    return ImageFeatures(keypoints, _root_sift(desc), scales, orientations, colors, _root_sift(extra_desc), extra_kp)
+    return ImageFeatures(keypoints, _root_sift(desc), scales, orientations, colors, _root_sift(extra_desc), extra_kp,
+                         response.astype(np.float32))
 
 
-_NO_KEYPOINTS = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128), np.float32),
+_NO_KEYPOINTS = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128), np.float32), np.zeros(0),
                  np.zeros((0, 128), np.float32), np.zeros(0, np.int64))
 
 
-def _detect(gray: np.ndarray, cfg: FeaturesConfig) -> tuple[np.ndarray, ...]:
+def _detect(gray: np.ndarray, cfg: FeaturesConfig, view0: tuple[np.ndarray, ...] | None = None) -> tuple[np.ndarray, ...]:
     """Keypoints of one grey image, from the ``max_num_features`` strongest detections:
-    ``(xy, size, angle_deg, desc, extra_desc, extra_keypoint)`` (extras: see :class:`ImageFeatures`).
+    ``(xy, size, angle_deg, desc, response, extra_desc, extra_keypoint)`` (extras: see :class:`ImageFeatures`).
 
     ``xy`` are OpenCV pixel coordinates of this image (centres at integers) with SIFT's upscale offset
     removed (see :data:`SIFT_UPSCALE_OFFSET_PX`); ``size`` and ``angle_deg`` as OpenCV's keypoints have
@@ -141,7 +153,8 @@ def _detect(gray: np.ndarray, cfg: FeaturesConfig) -> tuple[np.ndarray, ...]:
     keypoint back through the inverse warp, the offset removed in the warped image where SIFT made it;
     detections of one place in several views become one keypoint with several descriptors
     (:func:`_merge_views`). ``cv2.AffineFeature`` does the same but maps keypoints back with a per-view bias
-    (measured on blobs: 0.5 to 1.8 px), so it is not used.
+    (measured on blobs: 0.5 to 1.8 px), so it is not used. ``view0`` ``(xy, size, angle_deg, desc, response)``:
+    the unwarped view's detections, already made (see :func:`extract_one`).
     """
     if cfg.method != "asift":  # sift, and auto's first pass
         sift = cv2.SIFT_create(nfeatures=cfg.num_features, contrastThreshold=cfg.contrast_threshold,
@@ -150,10 +163,13 @@ def _detect(gray: np.ndarray, cfg: FeaturesConfig) -> tuple[np.ndarray, ...]:
         if desc is None or not kps:
             return _NO_KEYPOINTS
         xy = np.array([k.pt for k in kps], dtype=np.float64) - SIFT_UPSCALE_OFFSET_PX
-        return (xy, np.array([k.size for k in kps]), np.array([k.angle for k in kps]), desc, *_NO_KEYPOINTS[4:])
+        return (xy, np.array([k.size for k in kps]), np.array([k.angle for k in kps]), desc,
+                np.array([k.response for k in kps]), *_NO_KEYPOINTS[5:])
     sift = cv2.SIFT_create(nfeatures=0, contrastThreshold=cfg.contrast_threshold, edgeThreshold=cfg.edge_threshold)
-    parts = []
-    for view, mask, A in _affine_views(gray, cfg.affine_tilts, cfg.affine_roll_step_deg):
+    parts = [] if view0 is None else [view0]
+    for v, (view, mask, A) in enumerate(_affine_views(gray, cfg.affine_tilts, cfg.affine_roll_step_deg)):
+        if v == 0 and view0 is not None:
+            continue  # the unwarped view, given
         kps, desc = sift.detectAndCompute(view, mask)
         if desc is None or not kps:
             continue
@@ -172,18 +188,20 @@ def _detect(gray: np.ndarray, cfg: FeaturesConfig) -> tuple[np.ndarray, ...]:
     # subsets), ties broken by position: the choice never depends on the order of the views
     keep = np.lexsort((xy[:, 1], xy[:, 0], -response))[: cfg.num_features]
     keep = keep[np.lexsort((keep, views[keep]))]  # by view (plain image first), then detection order
-    return _merge_views(xy[keep], size[keep], angle[keep], desc[keep], views[keep], cfg.affine_merge_px)
+    kept, e_rows, e_owner = _merge_views(xy[keep], size[keep], views[keep], cfg.affine_merge_px)
+    kept, e_rows = keep[kept], keep[e_rows]
+    return xy[kept], size[kept], angle[kept], desc[kept], response[kept], desc[e_rows], e_owner
 
 
-def _merge_views(xy: np.ndarray, size: np.ndarray, angle: np.ndarray, desc: np.ndarray, views: np.ndarray,
-                 radius_px: float) -> tuple[np.ndarray, ...]:
+def _merge_views(xy: np.ndarray, size: np.ndarray, views: np.ndarray, radius_px: float) -> tuple[np.ndarray, ...]:
     """One keypoint per place: a keypoint of a later view within ``radius_px`` of a kept one (scales within
     2x) adds its descriptor to the kept keypoint (``extra``) instead of becoming a keypoint of its own.
 
     The plain image's keypoints come first and keep their (most precise) positions: the simulated views'
     subsampling costs localisation (homography test: median 0.14 px plain, 0.38 px over all views), and
     one scene point must not become several keypoints of one image (tracks would see it twice).
-    Returns ``(xy, size, angle, desc, extra_desc, extra_keypoint)``.
+    Returns row indices ``(kept, extra, extra_owner)``: the keypoints, the rows that become extra
+    descriptors, and the keypoint (a position in ``kept``) each belongs to.
     """
     from scipy.spatial import cKDTree
 
@@ -202,7 +220,7 @@ def _merge_views(xy: np.ndarray, size: np.ndarray, angle: np.ndarray, desc: np.n
         kept = np.concatenate([kept, rows[~same]])
     e_rows = np.concatenate(extra_rows) if extra_rows else np.zeros(0, np.int64)
     e_owner = np.concatenate(extra_owner).astype(np.int64) if extra_owner else np.zeros(0, np.int64)
-    return xy[kept], size[kept], angle[kept], desc[kept], desc[e_rows], e_owner
+    return kept, e_rows, e_owner
 
 
 def _affine_views(gray: np.ndarray, num_tilts: int, roll_step_deg: float = 72.0):
@@ -377,6 +395,8 @@ def merge_affine(plain: ImageFeatures, affine: ImageFeatures, radius_px: float) 
         orientations=np.concatenate([plain.orientations, affine.orientations[new]]),
         colors=np.concatenate([plain.colors, affine.colors[new]]),
         extra_descriptors=plain.extra_descriptors, extra_keypoint=plain.extra_keypoint,
+        responses=(np.concatenate([plain.responses, affine.responses[new]])
+                   if len(plain.responses) == len(plain) and len(affine.responses) == len(affine) else np.zeros(0, np.float32)),
     )
     return AffineUpgrade(union, affine, to_union)
 
@@ -390,7 +410,7 @@ def upgrade_features(
     acfg = cfg.affine()
     out: list[AffineUpgrade] = []
     with _images_in_parallel(cfg.num_threads), ThreadPoolExecutor(max_workers=max(1, cfg.num_threads)) as pool:
-        for k, (im, p, a) in enumerate(zip(images, plain, pool.map(lambda im: extract_one(im, acfg), images))):
+        for k, (im, p, a) in enumerate(zip(images, plain, pool.map(lambda ip: extract_one(ip[0], acfg, ip[1]), zip(images, plain)))):
             # the merge radius holds in the image SIFT ran on; keypoints are in the full image's pixels
             longer = max(im.width, im.height)
             scale = longer / cfg.max_image_size if cfg.max_image_size and longer > cfg.max_image_size else 1.0

@@ -98,6 +98,9 @@ class ImageFeatures:
     # matching compares keypoints by their best pair of descriptors
     extra_descriptors: np.ndarray = field(default_factory=lambda: np.zeros((0, 128), np.float32))  # (E, 128)
     extra_keypoint: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (E,) index into keypoints
+    # (N,) SIFT's detector response where known (empty otherwise): auto's affine pass ranks the SIFT pass's
+    # detections with its own views' by it instead of running SIFT on the image again
+    responses: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
