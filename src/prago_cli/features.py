@@ -101,6 +101,7 @@ def extract_one(image: ImageInfo, cfg: FeaturesConfig, plain: ImageFeatures | No
 
     ``plain``: with ``asift``, this image's SIFT features from the same settings (``auto``'s first pass, with
     their responses): they stand for the unwarped view, which is then not run again (a fifth of the time).
+    Their cap (8000) holds every unwarped detection that the pass's own cap (3000 over all views) can keep.
     """
     gray, rgb = read_image(image.path)
     h, w = gray.shape
