@@ -527,3 +527,12 @@ def test_affine_pass_reuses_the_sift_pass_as_its_unwarped_view(textured_pair):
     assert got.shape != own.keypoints.shape or not np.allclose(got, own.keypoints)
     no_resp = dataclasses.replace(moved, responses=np.zeros(0, np.float32))
     np.testing.assert_allclose(extract_one(info, cfg.affine(), no_resp).keypoints, own.keypoints, atol=1e-9)
+
+
+def test_max_over_groups_is_reduceat(rng):
+    from prago_cli.features import _max_over_groups
+
+    M = rng.normal(size=(40, 7))
+    starts = np.array([0, 1, 2, 5, 6, 12, 13, 39])
+    np.testing.assert_array_equal(_max_over_groups(M, starts), np.maximum.reduceat(M, starts, axis=0))
+    np.testing.assert_array_equal(_max_over_groups(M, np.arange(40)), M)
