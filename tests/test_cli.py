@@ -252,6 +252,18 @@ def test_disconnected_view_graph_gives_one_model_per_component(tmp_path):
         assert rec.num_points3D() > 0
 
 
+def test_roughly_attached_images_are_warned_about(tmp_path):
+    """SIFT alone joins the two far pairs only through pairs with a handful of inliers: the run says so."""
+    images, names = _two_far_pairs(tmp_path)
+    res = invoke(["run", images, EXAMPLE / "boxes.json", "-o", tmp_path / "sparse", *INTRINSICS, "--features", "sift", "--json"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    rough = summary["models"][0]["stats"]["roughly_registered_images"]
+    assert summary["num_models"] == 1 and len(rough) == 2
+    warned = [w for w in summary["warnings"] if w.startswith("model 0: 2 of 4 images")]
+    assert len(warned) == 1 and "poses are rough" in warned[0] and "warning: model 0: 2 of 4 images" in res.stderr
+
+
 def test_auto_features_join_what_sift_leaves_apart(tmp_path):
     """The default ``--features auto``: affine-simulated SIFT on the pairs between the two parts finds
     the verified pairs that join them, and the one model is right (against the ground truth)."""
@@ -261,6 +273,7 @@ def test_auto_features_join_what_sift_leaves_apart(tmp_path):
     assert res.exit_code == 0, res.stderr
     summary = json.loads(res.stdout)  # the log goes to stderr
     assert "affine-simulated SIFT on the 4 pairs between the parts" in res.stderr
+    assert not any("poses are rough" in w for w in summary["warnings"])  # verified pairs join the parts
     assert summary["num_models"] == 1 and summary["num_registered"] == 4
     assert summary["stats"]["affine_pass"]["pairs"] == 4 and summary["stats"]["affine_pass"]["pairs_improved"] >= 1
     res = invoke(["eval", "--gt", EXAMPLE / "gt", out, "--json"])

@@ -409,6 +409,14 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
         with timer.stage("bundle_adjustment"):
             models, cameras = _bundle_adjust(models, images, cameras, features, pairs, matches, normalised, cfg)
     models.sort(key=lambda m: (-len(m.image_ids), m.image_ids[0]))
+    for k, m in enumerate(models):
+        rough = m.stats.get("roughly_registered_images") or []
+        if rough:
+            shown = ", ".join(images[g].name for g in rough[:4]) + (", ..." if len(rough) > 4 else "")
+            warnings.append(
+                f"model {k}: {len(rough)} of {len(m.image_ids)} images are held to the rest only by pairs with "
+                f"{cfg.view_graph.attach_min_inliers}-{cfg.two_view.min_inliers - 1} 5-point inliers, so their poses are rough "
+                f"({shown}; roughly_registered_images in prago_run.json; --attach-min-inliers 0 leaves them out)")
     counts["num_models"] = len(models)
     timer.timings.setdefault("refinement", 0.0)
     counts["num_registered_images"] = int(sum(len(m.image_ids) for m in models))
