@@ -96,6 +96,12 @@ def _root_sift(desc: np.ndarray) -> np.ndarray:
     return np.sqrt(desc, out=desc)
 
 
+def _downscale(width: int, height: int, max_image_size: int) -> float:
+    """The factor features are extracted at: the longer side brought down to ``max_image_size`` (0: never)."""
+    longer = max(width, height)
+    return max_image_size / float(longer) if max_image_size and longer > max_image_size else 1.0
+
+
 def extract_one(image: ImageInfo, cfg: FeaturesConfig, plain: ImageFeatures | None = None) -> ImageFeatures:
     """SIFT keypoints (prago pixels) and RootSIFT descriptors of one image.
 
@@ -105,8 +111,8 @@ def extract_one(image: ImageInfo, cfg: FeaturesConfig, plain: ImageFeatures | No
     """
     gray, rgb = read_image(image.path)
     h, w = gray.shape
-    if cfg.max_image_size and max(h, w) > cfg.max_image_size:
-        factor = cfg.max_image_size / float(max(h, w))
+    factor = _downscale(w, h, cfg.max_image_size)
+    if factor < 1.0:
         gray_small = cv2.resize(gray, (round(w * factor), round(h * factor)), interpolation=cv2.INTER_AREA)
     else:
         gray_small = gray
@@ -194,6 +200,21 @@ def _detect(gray: np.ndarray, cfg: FeaturesConfig, view0: tuple[np.ndarray, ...]
     return xy[kept], size[kept], angle[kept], desc[kept], response[kept], desc[e_rows], e_owner
 
 
+def _same_place(xy_kept: np.ndarray, size_kept: np.ndarray, xy: np.ndarray, size: np.ndarray, radius_px: float) -> np.ndarray:
+    """For each detection ``(xy, size)``: the kept keypoint it is (the nearest within ``radius_px`` whose
+    scale is within 2x of its own), or -1."""
+    from scipy.spatial import cKDTree
+
+    owner = np.full(len(xy), -1, dtype=np.int64)
+    if len(xy_kept) and len(xy):
+        dist, nn = cKDTree(xy_kept).query(xy, k=1, distance_upper_bound=radius_px)
+        hit = np.flatnonzero(np.isfinite(dist))
+        ratio = size[hit] / np.maximum(size_kept[nn[hit]], 1e-9)
+        same = hit[(ratio > 0.5) & (ratio < 2.0)]
+        owner[same] = nn[same]
+    return owner
+
+
 def _merge_views(xy: np.ndarray, size: np.ndarray, views: np.ndarray, radius_px: float) -> tuple[np.ndarray, ...]:
     """One keypoint per place: a keypoint of a later view within ``radius_px`` of a kept one (scales within
     2x) adds its descriptor to the kept keypoint (``extra``) instead of becoming a keypoint of its own.
@@ -204,20 +225,15 @@ def _merge_views(xy: np.ndarray, size: np.ndarray, views: np.ndarray, radius_px:
     Returns row indices ``(kept, extra, extra_owner)``: the keypoints, the rows that become extra
     descriptors, and the keypoint (a position in ``kept``) each belongs to.
     """
-    from scipy.spatial import cKDTree
-
     kept = np.flatnonzero(views == views.min()) if len(views) else np.zeros(0, np.int64)
     extra_rows: list[np.ndarray] = []
     extra_owner: list[np.ndarray] = []
     for v in np.unique(views)[1:]:
         rows = np.flatnonzero(views == v)
-        dist, nn = cKDTree(xy[kept]).query(xy[rows], k=1, distance_upper_bound=radius_px)
-        hit = np.isfinite(dist)
-        ratio = size[rows[hit]] / np.maximum(size[kept[nn[hit]]], 1e-9)
-        same = np.zeros(len(rows), bool)
-        same[np.flatnonzero(hit)[(ratio > 0.5) & (ratio < 2.0)]] = True
+        owner = _same_place(xy[kept], size[kept], xy[rows], size[rows], radius_px)
+        same = owner >= 0
         extra_rows.append(rows[same])
-        extra_owner.append(nn[same])  # positions in ``kept`` so far (new keypoints are appended after)
+        extra_owner.append(owner[same])  # positions in ``kept`` so far (new keypoints are appended after)
         kept = np.concatenate([kept, rows[~same]])
     e_rows = np.concatenate(extra_rows) if extra_rows else np.zeros(0, np.int64)
     e_owner = np.concatenate(extra_owner).astype(np.int64) if extra_owner else np.zeros(0, np.int64)
@@ -389,17 +405,9 @@ class AffineUpgrade:
 
 def merge_affine(plain: ImageFeatures, affine: ImageFeatures, radius_px: float) -> AffineUpgrade:
     """Add ``affine``'s keypoints to ``plain``'s: one within ``radius_px`` of a plain keypoint with a scale
-    within 2x is that keypoint (the rule of :func:`_merge_views`, so one scene point stays one keypoint of
-    the image); the others are appended."""
-    from scipy.spatial import cKDTree
-
-    to_union = np.full(len(affine), -1, dtype=np.int64)
-    if len(plain) and len(affine):
-        dist, nn = cKDTree(plain.keypoints).query(affine.keypoints, k=1, distance_upper_bound=radius_px)
-        hit = np.flatnonzero(np.isfinite(dist))
-        ratio = affine.scales[hit] / np.maximum(plain.scales[nn[hit]], 1e-9)
-        same = hit[(ratio > 0.5) & (ratio < 2.0)]
-        to_union[same] = nn[same]
+    within 2x is that keypoint (:func:`_same_place`, the rule of :func:`_merge_views`, so one scene point
+    stays one keypoint of the image); the others are appended."""
+    to_union = _same_place(plain.keypoints, plain.scales, affine.keypoints, affine.scales, radius_px)
     new = np.flatnonzero(to_union < 0)
     to_union[new] = len(plain) + np.arange(len(new))
     union = ImageFeatures(
@@ -426,9 +434,7 @@ def upgrade_features(
     with _images_in_parallel(cfg.num_threads), ThreadPoolExecutor(max_workers=max(1, cfg.num_threads)) as pool:
         for k, (im, p, a) in enumerate(zip(images, plain, pool.map(lambda ip: extract_one(ip[0], acfg, ip[1]), zip(images, plain)))):
             # the merge radius holds in the image SIFT ran on; keypoints are in the full image's pixels
-            longer = max(im.width, im.height)
-            scale = longer / cfg.max_image_size if cfg.max_image_size and longer > cfg.max_image_size else 1.0
-            out.append(merge_affine(p, a, cfg.affine_merge_px * scale))
+            out.append(merge_affine(p, a, cfg.affine_merge_px / _downscale(im.width, im.height, cfg.max_image_size)))
             if progress:
                 progress("features", k + 1, len(images))
     return out

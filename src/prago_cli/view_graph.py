@@ -69,6 +69,11 @@ def _components(n: int, edges: list[tuple[int, int]]) -> list[list[int]]:
     return sorted(groups.values(), key=lambda g: (-len(g), g[0]))
 
 
+def _is_strong(g: PairGeometry, cfg: ViewGraphConfig) -> bool:
+    """A pair of the first tier: a candidate with at least ``strong_min_inliers`` inliers."""
+    return g.status == "ok" and g.num_inliers >= cfg.strong_min_inliers
+
+
 def build_view_graph(
     n: int, pairs: dict[tuple[int, int], PairGeometry], cfg: ViewGraphConfig = ViewGraphConfig(),
     active: list[int] | None = None,
@@ -85,7 +90,7 @@ def build_view_graph(
     active_set = set(range(n)) if active is None else set(active)
     usable = [g for g in pairs.values() if g.i in active_set and g.j in active_set]
     cands = [g for g in usable if g.status == "ok"]
-    strong = [g for g in cands if g.num_inliers >= cfg.strong_min_inliers]
+    strong = [g for g in cands if _is_strong(g, cfg)]
     weak = sorted((g for g in cands if g.num_inliers < cfg.strong_min_inliers), key=lambda g: (-g.num_inliers, g.i, g.j))
     edges = [g.pair for g in sorted(strong, key=lambda g: g.pair)]
     uf = _UnionFind(n)
@@ -140,8 +145,7 @@ def pairs_between_parts(
     degrees off)."""
     active = list(range(n)) if active is None else sorted(active)
     act = set(active)
-    strong = [p for p, g in pairs.items() if g.status == "ok" and g.num_inliers >= cfg.strong_min_inliers
-              and g.i in act and g.j in act]
+    strong = [p for p, g in pairs.items() if _is_strong(g, cfg) and g.i in act and g.j in act]
     if bridge_min_inliers > 0:
         n_parts = len(_components(n, strong))
         # removing a bridge leaves the others bridges (it lies on no cycle): test each against all strong
