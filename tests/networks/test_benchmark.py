@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from prago_cli.errors import EXIT_INPUT
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.io.posernet_json import write_posernet_json
-from prago_cli.networks.benchmark import ORACLE_PIPELINES, PIPELINES, _average, _parts_by_inliers, bench_graph
+from prago_cli.networks.benchmark import ORACLE_PIPELINES, PIPELINES, _average, _parts_by_inliers, bench_graph, box_evidence
 from prago_cli.networks.commands import bench_cmd
 from prago_cli.synth.graphs import SynthConfig, generate_graphs
 
@@ -72,6 +72,37 @@ def test_fixing_the_flipped_edges_recovers_the_truth(graph):
     assert res["raw+eig"]["rot_mean_deg"] > 1.0
 
 
+def test_the_box_oracle_takes_the_box_estimate_only_on_the_bad_edges(graph):
+    bad = {0, 3}
+    g = _with_errors(graph, lambda k: 60.0 if k in bad else 0.0)
+    # the box-centre estimate: exact on the bad edges, 90 degrees off on one good edge (which must stay raw)
+    edges = []
+    for k, e in enumerate(g.edges):
+        est = {key: v for key, v in e.estimates.items() if key != "bb_centre_5pt"}
+        t = e.ground_truth.t / np.linalg.norm(e.ground_truth.t)
+        if k in bad:
+            est["bb_centre_5pt"] = Rigid3(e.ground_truth.R, t)
+        elif k == 1:
+            est["bb_centre_5pt"] = Rigid3(_rot([0, 0, 1], 90.0) @ e.ground_truth.R, t)
+        edges.append(dataclasses.replace(e, estimates=est))
+    g = dataclasses.replace(g, edges=edges)
+    out = bench_graph(g, {}, oracles=True)
+    assert out["pipelines"]["oracle_box30+irls"]["rot_mean_deg"] < 1e-4
+    assert sorted(round(r) for r, _ in out["box_edges"]) == [60, 60]
+    assert np.allclose([b for _, b in out["box_edges"]], 0.0, atol=1e-4)
+    # without box estimates the bound is the raw pipeline
+    bare = dataclasses.replace(g, edges=[dataclasses.replace(e, estimates={"feature_5pt": e.estimates["feature_5pt"]}) for e in g.edges])
+    res = bench_graph(bare, {}, oracles=True)
+    assert res["pipelines"]["oracle_box30+irls"]["rot_mean_deg"] == pytest.approx(res["pipelines"]["raw+irls"]["rot_mean_deg"], abs=1e-9)
+    assert all(np.isnan(b) for _, b in res["box_edges"])
+
+
+def test_box_evidence_counts_edges_without_an_estimate():
+    got = box_evidence([[40.0, 5.0], [50.0, 80.0], [60.0, float("nan")], [170.0, float("nan")]])
+    assert got == {"num_edges": 4, "with_estimate_pct": 50.0, "median_error_deg": 42.5, "under_10_deg_pct_of_edges": 25.0}
+    assert box_evidence([])["num_edges"] == 0
+
+
 def _weak_camera_zero(graph):
     """Camera 0 joined to the rest only by pairs with too few inliers for a ``prago run`` edge."""
     edges = [dataclasses.replace(e, support={**e.support, "num_inliers": 5 if 0 in (e.i, e.j) else 100}) for e in graph.edges]
@@ -126,6 +157,7 @@ def test_cli_json_has_every_pipeline_and_the_edge_statistics(tmp_path):
     num_edges = sum(len(g.edge_arrays("feature_5pt")[0]) for g in graphs)
     assert int(np.sum(out["transfer_matrix"]["counts"])) == num_edges
     assert 0.0 <= out["oracle_graphs_needing_an_edge_over_30_deg_pct"] <= 100.0
+    assert set(out["oracle_box_estimates_on_edges_over_30_deg"]) == {"num_edges", "with_estimate_pct", "median_error_deg", "under_10_deg_pct_of_edges"}
 
 
 def test_cli_table_names_every_pipeline_in_full(tmp_path):

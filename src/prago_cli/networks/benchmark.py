@@ -26,15 +26,18 @@ from prago_cli.evaluation import evaluate, summarize
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.geometry.rotations import angle_between, quat_to_matrix
 from prago_cli.networks.data import irls_start
-from prago_cli.networks.inputs import graph_from_poser
+from prago_cli.networks.inputs import graph_from_poser, pose_vector
 from prago_cli.networks.weights import trained_rago_iterations
 from prago_cli.view_graph import _components
 
 PIPELINES = ("raw+eig", "raw+irls", "raw+glomap", "raw+rago", "refined+eig", "refined+irls", "refined+glomap", "refined+rago", "prago", "prago_unguarded")
 # ground-truth bounds of what an edge refinement could give (``oracles=True``), each through IRLS + BATA:
 # the raw edges above 150 / 30 degrees replaced by their true pose (a perfect refiner of those edges), or
-# left in but weighted 1e-6 (a perfect edge classifier: the edge still holds a camera no other edge reaches)
-ORACLE_PIPELINES = ("oracle_fix150+irls", "oracle_fix30+irls", "oracle_drop30+irls")
+# left in but weighted 1e-6 (a perfect edge classifier: the edge still holds a camera no other edge reaches),
+# or replaced by the pair's 5-point estimate on its matched box centres (``bb_centre_5pt``) where it has one:
+# what the boxes' own two-view geometry gives an edge refinement that knew which edges are wrong
+ORACLE_PIPELINES = ("oracle_fix150+irls", "oracle_fix30+irls", "oracle_drop30+irls", "oracle_box30+irls")
+BOX_SOURCE = "bb_centre_5pt"
 ERROR_BINS_DEG = np.arange(0.0, 181.0, 10.0)
 
 
@@ -150,6 +153,16 @@ def bench_graph(graph, nets: dict, iterations: int = 8, oracles: bool = False) -
             fixed[raw_err > thr] = gt_pose[raw_err > thr]
             runs.append((f"oracle_fix{thr}+irls", "irls", fixed, None, w))
         runs.append(("oracle_drop30+irls", "irls", inputs["raw"], None, np.where(raw_err[sel] > 30, 1e-6, w)))
+        boxed = inputs["raw"].copy()
+        box_err = np.full(len(used), np.nan)  # rotation error of the box-centre estimate, NaN where there is none
+        for k, e in enumerate(used):
+            est = graph.edges[int(e)].estimates.get(BOX_SOURCE)
+            if est is not None:
+                box_err[k] = np.degrees(angle_between(est.R[None], R_gt[k][None]))[0]
+                if raw_err[k] > 30:
+                    boxed[k] = pose_vector(est)
+        runs.append(("oracle_box30+irls", "irls", boxed, None, w))
+        out["box_edges"] = [[float(r), float(b)] for r, b in zip(raw_err, box_err) if r > 30]
         # does some camera of the component hang on edges above 30 degrees only?
         good = [tuple(map(int, e)) for e, err in zip(idx, raw_err[sel]) if err <= 30]
         out["needs_bad_edge"] = len(_components(len(comp), good)) > 1
@@ -163,6 +176,19 @@ def bench_graph(graph, nets: dict, iterations: int = 8, oracles: bool = False) -
         pred = {str(c): Rigid3(R[k], -R[k] @ C[k]) for c, k in local.items()}
         out["pipelines"][name] = evaluate(gt, pred, names)
     return out
+
+
+def box_evidence(box_edges: list[list[float]]) -> dict:
+    """What the box-centre 5-point estimates say on the raw edges above 30 degrees: ``box_edges`` holds
+    ``[raw error, box-estimate error (NaN: none)]`` per such edge (degrees)."""
+    b = np.array([e[1] for e in box_edges], dtype=float)
+    has = ~np.isnan(b)
+    return {
+        "num_edges": int(len(b)),
+        "with_estimate_pct": float(100 * has.mean()) if len(b) else None,
+        "median_error_deg": float(np.median(b[has])) if has.any() else None,
+        "under_10_deg_pct_of_edges": float(100 * np.mean(b[has] < 10.0) * has.mean()) if has.any() else None,
+    }
 
 
 def _worker_init() -> None:
@@ -219,10 +245,12 @@ def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = N
         pool = None
         results = (bench_graph(g, nets, iterations, oracles) for g in _graphs(path, split, limit))
     needs_bad_edge: list[bool] = []
+    box_edges: list[list[float]] = []
     try:
         for res in results:
             if "needs_bad_edge" in res:
                 needs_bad_edge.append(res["needs_bad_edge"])
+            box_edges.extend(res.get("box_edges", []))
             for p, ev in res["pipelines"].items():
                 per_pipeline.setdefault(p, []).append(ev)
             for k, e in res["edges"].items():
@@ -239,6 +267,7 @@ def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = N
     out: dict = {"n_graphs": count, "pipelines": {p: summary[p] for p in PIPELINES + ORACLE_PIPELINES if p in summary}}
     if needs_bad_edge:
         out["oracle_graphs_needing_an_edge_over_30_deg_pct"] = float(100 * np.mean(needs_bad_edge))
+        out["oracle_box_estimates_on_edges_over_30_deg"] = box_evidence(box_edges)
     ref_key = "prago" if "prago" in edges else "refined"
     if ref_key in edges and len(raw):
         ref = np.array(edges[ref_key])

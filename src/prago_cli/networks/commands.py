@@ -59,7 +59,8 @@ def train_cmd(config_path, workdir, output, train_data, val_data, max_minutes, q
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Edge-error histograms before and after refinement and the transfer matrix (PNG), as the paper's Fig. 3.")
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes (results do not depend on it).")
 @click.option("--oracle", is_flag=True, help="Also the ground-truth bounds of refinement: raw edges above 150 or 30 degrees set to their true pose, "
-              "or those above 30 degrees weighted 1e-6, each through IRLS + BATA.")
+              "or those above 30 degrees weighted 1e-6, or replaced by their box-centre 5-point estimate (bb_centre_5pt) where they have one, "
+              "each through IRLS + BATA; and how good those box-centre estimates are.")
 @click.option("--json", "as_json", is_flag=True, help="Per pipeline the keys of `prago eval --summary`, plus edges_over_150_deg_pct.")
 def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, oracle, as_json) -> None:
     """The paper's Tables 1 and 3 on PoserNet-format graphs: raw and refined inputs through each averager."""
@@ -111,3 +112,9 @@ def _render(out: dict) -> None:
                       f"edges under 1° that end above 2°: {w['value']:.2f} % of {w['num_accurate_edges']}")
     if "oracle_graphs_needing_an_edge_over_30_deg_pct" in out:
         console.print(f"graphs with a camera that only edges above 30° reach: {out['oracle_graphs_needing_an_edge_over_30_deg_pct']:.1f} %")
+        b = out["oracle_box_estimates_on_edges_over_30_deg"]
+        if b["num_edges"]:
+            median = "-" if b["median_error_deg"] is None else f"{b['median_error_deg']:.1f}°"
+            under = "-" if b["under_10_deg_pct_of_edges"] is None else f"{b['under_10_deg_pct_of_edges']:.1f} %"
+            console.print(f"raw edges above 30°: {b['num_edges']}; {b['with_estimate_pct']:.1f} % have a box-centre 5-point estimate, "
+                          f"median error {median}; under 10° for {under} of them")
