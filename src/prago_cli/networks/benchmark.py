@@ -154,15 +154,15 @@ def bench_graph(graph, nets: dict, iterations: int = 8, oracles: bool = False) -
             runs.append((f"oracle_fix{thr}+irls", "irls", fixed, None, w))
         runs.append(("oracle_drop30+irls", "irls", inputs["raw"], None, np.where(raw_err[sel] > 30, 1e-6, w)))
         boxed = inputs["raw"].copy()
-        box_err = np.full(len(used), np.nan)  # rotation error of the box-centre estimate, NaN where there is none
-        for k, e in enumerate(used):
-            est = graph.edges[int(e)].estimates.get(BOX_SOURCE)
+        out["box_edges"] = []  # per raw edge above 30 degrees: [its error, its box-centre estimate's (NaN: none)]
+        for k in np.flatnonzero(raw_err > 30):
+            est = graph.edges[int(used[k])].estimates.get(BOX_SOURCE)
+            box_err = float("nan")
             if est is not None:
-                box_err[k] = np.degrees(angle_between(est.R[None], R_gt[k][None]))[0]
-                if raw_err[k] > 30:
-                    boxed[k] = pose_vector(est)
+                box_err = float(np.degrees(angle_between(est.R[None], R_gt[k][None]))[0])
+                boxed[k] = pose_vector(est)
+            out["box_edges"].append([float(raw_err[k]), box_err])
         runs.append(("oracle_box30+irls", "irls", boxed, None, w))
-        out["box_edges"] = [[float(r), float(b)] for r, b in zip(raw_err, box_err) if r > 30]
         # does some camera of the component hang on edges above 30 degrees only?
         good = [tuple(map(int, e)) for e, err in zip(idx, raw_err[sel]) if err <= 30]
         out["needs_bad_edge"] = len(_components(len(comp), good)) > 1
