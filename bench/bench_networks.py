@@ -114,7 +114,7 @@ def large_graph(n: int, weights: Path | None, seed: int = 0) -> dict:
         ef = f32(np.r_[inputs[3].numpy(), inputs[3].numpy()])
         # started as prago run starts it: from robust IRLS on the same edges, in IRLS's gauge (the network
         # reads orientations in that frame; see prago_cli.networks.rago)
-        from prago_cli.rotation_averaging import RotationAveragingConfig, average_rotations
+        from prago_cli.stages.rotation_averaging import RotationAveragingConfig, average_rotations
 
         t0 = time.perf_counter()
         init = average_rotations(n, idx, rel, np.expm1(inputs[3].numpy()[:, 0].astype(np.float64) * 5.0) + 1.0,

@@ -44,16 +44,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, SHARED_DATA  # noqa: E402
 
-from prago_cli.eig_se3 import eig_rotations, eig_se3  # noqa: E402
+from prago_cli.lab.eig_se3 import eig_rotations, eig_se3  # noqa: E402
 from prago_cli.evaluation import evaluate, summarize  # noqa: E402
 from prago_cli.geometry.rigid import Rigid3  # noqa: E402
-from prago_cli.io.posernet_json import PoserGraph, iter_posernet_json  # noqa: E402
-from prago_cli.rotation_averaging import RotationAveragingConfig, average_rotations  # noqa: E402
-from prago_cli.synth.stats import GraphStats, box_statistics, plot_histograms  # noqa: E402
-from prago_cli.translation_averaging import BataConfig, average_translations, edge_directions  # noqa: E402
+from prago_cli.lab.posernet_json import PoserGraph, iter_posernet_json  # noqa: E402
+from prago_cli.stages.rotation_averaging import RotationAveragingConfig, average_rotations  # noqa: E402
+from prago_cli.lab.synth.stats import GraphStats, box_statistics, plot_histograms  # noqa: E402
+from prago_cli.stages.translation_averaging import BataConfig, average_translations, edge_directions  # noqa: E402
+from prago_cli.stages.view_graph import connected_components  # noqa: E402
 
 PAPER_SPLIT = (14000, 7000)
-SYNTH_CLI = [sys.executable, "-c", "import sys; from prago_cli.synth.commands import synth; sys.exit(synth())"]
+SYNTH_CLI = [sys.executable, "-c", "import sys; from prago_cli.lab.synth.commands import synth; sys.exit(synth())"]
 
 
 def _f(v, nd: int = 2, pct: bool = False) -> str:
@@ -84,20 +85,7 @@ def run_synth(args: list[str]) -> tuple[float, float, str]:
 
 
 def _largest_component(n: int, edges: np.ndarray) -> list[int]:
-    parent = list(range(n))
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    for a, b in edges:
-        parent[find(int(a))] = find(int(b))
-    groups: dict[int, list[int]] = {}
-    for k in range(n):
-        groups.setdefault(find(k), []).append(k)
-    return max(groups.values(), key=lambda g: (len(g), -g[0]))
+    return connected_components(n, [(int(a), int(b)) for a, b in edges])[0]
 
 
 def average_graph(g: PoserGraph, source: str = "feature_5pt", ra_cfg: RotationAveragingConfig = RotationAveragingConfig(),
@@ -243,8 +231,8 @@ def print_support(name: str, sup: dict) -> None:
 
 
 def real_box_section() -> dict:
-    from prago_cli.box_association import associate_boxes
-    from prago_cli.features import extract_features, match_all_pairs
+    from prago_cli.stages.box_association import associate_boxes
+    from prago_cli.stages.features import extract_features, match_all_pairs
     from prago_cli.io.boxes import load_boxes
     from prago_cli.io.images import list_images
 

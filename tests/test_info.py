@@ -34,11 +34,17 @@ def test_collect_info_keys_and_versions(no_weights):
     json.dumps(out)  # JSON-ready
 
 
-def test_weights_search_order(monkeypatch, tmp_path):
-    monkeypatch.setenv(info.WEIGHTS_ENV, str(tmp_path))
+def test_weights_search_order_is_the_one_prago_run_uses(monkeypatch, tmp_path):
+    from prago_cli.networks import weights
+
+    monkeypatch.setenv(weights.WEIGHTS_ENV, str(tmp_path))
     origins = [origin for origin, _ in info.weights_search_path()]
-    assert origins[0] == f"${info.WEIGHTS_ENV}" and "repository" in origins[1] and "package" in origins[2]
-    assert info.weights_search_path()[1][1] == Path(info.__file__).resolve().parents[2] / "weights"
+    assert origins[0] == f"${weights.WEIGHTS_ENV}" and "package" in origins[1] and "repository" in origins[2]
+    assert info.weights_search_path()[2][1] == Path(info.__file__).resolve().parents[2] / "weights"
+    assert info.weights_search_path is weights.weights_search_path
+    # prago run takes the first folder with a manifest from the same list
+    (tmp_path / "manifest.json").write_text("{}")
+    assert weights.default_weights_dir() == tmp_path
 
 
 def _weights_folder(tmp_path: Path, good: bytes = b"net-a", manifest=None) -> Path:
@@ -48,11 +54,11 @@ def _weights_folder(tmp_path: Path, good: bytes = b"net-a", manifest=None) -> Pa
     (folder / "b.pt").write_bytes(b"net-b")
     sha = hashlib.sha256(good).hexdigest()
     if manifest is None:
-        manifest = {"weights": [
-            {"name": "refine", "file": "a.pt", "sha256": sha, "format": "torchscript"},
-            {"name": "rotavg", "file": "b.pt", "sha256": "0" * 64},
-            {"name": "gone", "file": "c.pt", "sha256": sha},
-        ]}
+        manifest = {"format": "prago-weights/1", "modules": {
+            "refine": {"file": "a.pt", "sha256": sha, "format": "torchscript"},
+            "rotavg": {"file": "b.pt", "sha256": "0" * 64},
+            "gone": {"file": "c.pt", "sha256": sha},
+        }}
     (folder / "manifest.json").write_text(json.dumps(manifest))
     (folder / "CARD.md").write_text("# Training card\ntrained on 7-Scenes small graphs\n")
     return folder
@@ -71,16 +77,19 @@ def test_weights_checksums_and_card(monkeypatch, tmp_path):
     assert "7-Scenes" in w["card"]["text"]
 
 
-def test_weights_ok_list_manifest_and_invalid(monkeypatch, tmp_path):
+def test_weights_ok_and_invalid_manifests(monkeypatch, tmp_path):
     sha = hashlib.sha256(b"net-a").hexdigest()
-    folder = _weights_folder(tmp_path, manifest=[{"file": "a.pt", "sha256": sha.upper()}])
+    folder = _weights_folder(tmp_path, manifest={"format": "prago-weights/1", "modules": {"refine": {"file": "a.pt", "sha256": sha.upper()}}})
     monkeypatch.setattr(info, "weights_search_path", lambda: [("test", folder)])
     w = info.find_weights()
-    assert w["status"] == "ok" and w["entries"][0]["name"] == "a"
+    assert w["status"] == "ok" and w["entries"][0]["name"] == "refine"
     (folder / "manifest.json").write_text("{not json")
     assert info.find_weights()["status"] == "invalid"
-    (folder / "manifest.json").write_text(json.dumps({"refine": {"file": "a.pt", "sha256": sha}}))
-    assert info.find_weights()["status"] == "ok"
+    # layouts prago never writes are not guessed at
+    for other in ([{"file": "a.pt", "sha256": sha}], {"weights": [{"file": "a.pt", "sha256": sha}]}, {"refine": {"file": "a.pt", "sha256": sha}}):
+        (folder / "manifest.json").write_text(json.dumps(other))
+        w = info.find_weights()
+        assert w["status"] == "invalid" and "prago-weights/1" in w["error"]
 
 
 def _fake_colmap(folder: Path, script: str) -> None:

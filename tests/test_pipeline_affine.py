@@ -10,13 +10,13 @@ import pytest
 
 from prago_cli.config import RunConfig
 from prago_cli.evaluation import load_poses
-from prago_cli.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
+from prago_cli.stages.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.io.boxes import load_boxes
 from prago_cli.io.cameras import CamerasConfig, resolve_cameras
 from prago_cli.io.images import list_images
 from prago_cli.pipeline import _affine_pass, _better, _Timer
-from prago_cli.two_view import estimate_all_pairs, normalise_keypoints
+from prago_cli.stages.two_view import estimate_all_pairs, normalise_keypoints
 from prago_cli.types import BoxMatches, PairGeometry
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "tum_fr3_office"

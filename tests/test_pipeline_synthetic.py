@@ -15,10 +15,11 @@ import pytest
 
 from prago_cli.config import RunConfig
 from prago_cli.evaluation import umeyama_sim3
-from prago_cli.features import match_all_pairs
+from prago_cli.stages.features import match_all_pairs
 from prago_cli.pipeline import _Timer, reconstruct_component
-from prago_cli.two_view import estimate_pair, normalise_keypoints
-from prago_cli.view_graph import build_view_graph
+from prago_cli.stages.two_view import estimate_pair, normalise_keypoints
+from prago_cli.stages.view_graph import ViewGraph, build_view_graph
+from prago_cli.types import Evidence
 from synthetic import align_rotations, direction_error_deg, make_boxes, make_features, make_scene, rotation_error_deg
 
 
@@ -47,7 +48,8 @@ def _run(inputs, cfg: RunConfig, component=None, edges=None, attach=(), nets=Non
     component = component or graph.components[0]
     edges = edges if edges is not None else graph.edges
     timer = _Timer(None)
-    model = reconstruct_component(component, edges, list(attach), pairs, matches, scene.cameras, sf.features, normalised, cfg, timer, nets)
+    ev = Evidence(cameras=scene.cameras, boxes=[], features=sf.features, matches=matches, pairs=pairs, normalised=normalised)
+    model = reconstruct_component(component, ViewGraph(edges=edges, components=[component], attach_edges=list(attach)), ev, cfg, timer, nets)
     return model, timer, graph
 
 

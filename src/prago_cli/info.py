@@ -2,8 +2,8 @@
 
 * ``versions``: prago and each dependency from package metadata (importing torch would cost 1.4 s), the
   optional ``matplotlib`` (``pip install prago[plot]``) included;
-* ``weights``: the first folder holding ``manifest.json`` among ``$PRAGO_WEIGHTS_DIR``, the repository's
-  ``weights/`` (next to ``src/``) and the installed package data ``prago_cli/_weights``; each manifest
+* ``weights``: the first folder holding ``manifest.json`` in the order ``prago run`` searches
+  (:func:`prago_cli.networks.weights.weights_search_path`); each manifest
   entry's file with its SHA-256 recomputed and compared, and the training card (``CARD.md`` or
   ``README.md`` in that folder). ``status`` is ``"none found"`` when no folder has a manifest;
 * ``colmap``: the ``colmap`` binary on ``PATH`` and the version from the first line of ``colmap -h``;
@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
@@ -24,8 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from prago_cli import __version__
+from prago_cli.networks.weights import sha256, weights_search_path
 
-WEIGHTS_ENV = "PRAGO_WEIGHTS_DIR"
 MANIFEST = "manifest.json"
 CARD_NAMES = ("CARD.md", "README.md")
 COLMAP_TIMEOUT_S = 10.0
@@ -64,18 +63,6 @@ def versions() -> dict[str, str]:
 # ------------------------------------------------------------------------------------------------ weights
 
 
-def weights_search_path() -> list[tuple[str, Path]]:
-    """Where weights are looked for, in order: ``(origin, folder)``."""
-    out: list[tuple[str, Path]] = []
-    env = os.environ.get(WEIGHTS_ENV)
-    if env:
-        out.append((f"${WEIGHTS_ENV}", Path(env)))
-    here = Path(__file__).resolve().parent
-    out.append(("repository weights/", here.parents[1] / "weights"))
-    out.append(("package data prago_cli/_weights", here / "_weights"))
-    return out
-
-
 def find_weights() -> dict[str, Any]:
     """The first weights folder with a manifest, its entries checked; ``status`` ok | mismatch | invalid | none found."""
     searched = weights_search_path()
@@ -105,21 +92,15 @@ def _check_manifest(origin: str, folder: Path, manifest_path: Path) -> dict[str,
 
 
 def _manifest_entries(manifest: Any) -> list[dict[str, Any]]:
-    """Entries of a manifest: prago's own ``{"format": "prago-weights/1", "modules": {name: {...}}}``, or
-    a list of objects, ``{"weights"|"networks"|"models": [...]}`` or ``{name: {...}}``; each must have a
+    """The module entries of a ``prago-weights/1`` manifest (:mod:`prago_cli.networks.weights`); each must have a
     ``file``."""
-    if isinstance(manifest, dict) and isinstance(manifest.get("modules"), dict):  # prago-weights/1 (networks.weights)
-        manifest = [{"name": name, **entry} for name, entry in manifest["modules"].items() if isinstance(entry, dict)]
-    elif isinstance(manifest, dict):
-        for key in ("weights", "networks", "models", "entries"):
-            if isinstance(manifest.get(key), list):
-                manifest = manifest[key]
-                break
-        else:
-            manifest = [{"name": name, **entry} for name, entry in manifest.items() if isinstance(entry, dict)]
-    if not isinstance(manifest, list) or not all(isinstance(e, dict) and isinstance(e.get("file"), str) for e in manifest):
-        raise ValueError("expected a list of entries, each an object with a 'file'")
-    return manifest
+    modules = manifest.get("modules") if isinstance(manifest, dict) else None
+    if not isinstance(modules, dict):
+        raise ValueError("expected a prago-weights/1 manifest with a 'modules' object")
+    entries = [{"name": name, **entry} for name, entry in modules.items() if isinstance(entry, dict)]
+    if not all(isinstance(e.get("file"), str) for e in entries):
+        raise ValueError("every module entry needs a 'file'")
+    return entries
 
 
 def _check_entry(folder: Path, entry: dict[str, Any]) -> dict[str, Any]:
@@ -133,7 +114,7 @@ def _check_entry(folder: Path, entry: dict[str, Any]) -> dict[str, Any]:
     if not path.is_file():
         info["problem"] = "file missing"
         return info
-    info["sha256"] = sha256_of(path)
+    info["sha256"] = sha256(path)
     info["size_bytes"] = path.stat().st_size
     if not expected:
         info["problem"] = "no sha256 in the manifest"
@@ -142,14 +123,6 @@ def _check_entry(folder: Path, entry: dict[str, Any]) -> dict[str, Any]:
     else:
         info["ok"] = True
     return info
-
-
-def sha256_of(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _read_card(folder: Path) -> dict[str, str] | None:

@@ -12,6 +12,7 @@ Frames and units, once for the whole package:
 
 from __future__ import annotations
 
+import enum
 import functools
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,21 @@ from pathlib import Path
 import numpy as np
 
 from prago_cli.geometry.rigid import Rigid3
+
+
+class StrChoice(str, enum.Enum):
+    """A closed set of names for a config field (``method``, ``keypoints``, ...).
+
+    Members compare, hash, format and serialise (json) as their string value, so ``cfg.method == "irls"``,
+    ``f"{cfg.method}"`` and ``prago_run.json`` read as before; :mod:`prago_cli.config` turns strings from
+    the command line, ``--set`` or a config file into members and rejects the others.
+    """
+
+    def __str__(self) -> str:
+        return str(self.value)
+
+    def __format__(self, spec: str) -> str:
+        return format(str(self.value), spec)
 
 
 @dataclass(frozen=True)
@@ -171,3 +187,16 @@ class RunResult:
     timings: dict[str, float]
     config: dict
     warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Evidence:
+    """What the stages up to two-view geometry produce (global image indices): the input of the view graph
+    and of each component's reconstruction."""
+
+    cameras: list[CameraSpec]
+    boxes: list[ImageBoxes]
+    features: list[ImageFeatures]
+    matches: dict[tuple[int, int], np.ndarray]  # putative matches per pair, (M, 2) keypoint indices
+    pairs: dict[tuple[int, int], PairGeometry]
+    normalised: list[np.ndarray] = field(default_factory=list)  # per image (N, 2) undistorted camera coordinates

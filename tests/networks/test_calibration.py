@@ -3,11 +3,11 @@
 import numpy as np
 import torch
 
-from prago_cli.io.posernet_json import write_posernet_json
-from prago_cli.networks.data import load_samples, make_batch
+from prago_cli.lab.posernet_json import write_posernet_json
+from prago_cli.lab.data import load_samples, make_batch
 from prago_cli.networks.refine import RefineNet
-from prago_cli.networks.train import calibrate_keep_threshold
-from prago_cli.synth.graphs import SynthConfig, generate_graphs
+from prago_cli.lab.train import calibrate_keep_threshold
+from prago_cli.lab.synth.graphs import SynthConfig, generate_graphs
 
 
 def test_calibration_respects_its_constraints_and_sets_the_module(tmp_path):

@@ -4,7 +4,7 @@
 * :mod:`~prago_cli.networks.rago`: the RAGO-style recurrent rotation-averaging network (paper 3.3).
 * :mod:`~prago_cli.networks.inputs`: the numpy side: graph tensors from pipeline data or PoserNet graphs.
 * :mod:`~prago_cli.networks.weights`: the manifest, checksums and loading of the shipped TorchScript files.
-* :mod:`~prago_cli.networks.train`: ``prago train``.
+* :mod:`~prago_cli.lab.train`: ``prago train``.
 
 Inside scripted code keep ``typing.List``/``Optional`` annotations (TorchScript does not take ``list[...]``).
 """

@@ -15,12 +15,18 @@ import numpy as np
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.geometry.rotations import quat_to_matrix
 from prago_cli.networks.inputs import build_graph
-from prago_cli.types import CameraSpec, ImageBoxes, PairGeometry
+from prago_cli.types import CameraSpec, ImageBoxes, PairGeometry, StrChoice
+
+
+class NetworkUse(StrChoice):
+    AUTO = "auto"  # whenever the weights load
+    ON = "on"
+    OFF = "off"
 
 
 @dataclass(frozen=True)
 class NetworksConfig:
-    refine: str = "auto"  # auto: the refinement network whenever its weights load | on | off (--refine/--no-refine)
+    refine: NetworkUse = NetworkUse.AUTO  # auto: the refinement network whenever its weights load | on | off (--refine/--no-refine)
     weights_dir: str | None = None  # default: $PRAGO_WEIGHTS_DIR, the packaged weights, the repository's weights/
     rago_iterations: int | None = None  # iterations of the averaging network; None: what the weights were trained for
     max_cameras: int = 500  # larger graphs take the classical path
@@ -82,7 +88,7 @@ def run_module(module, *args):
 
 
 def _normaliser(camera: CameraSpec):
-    from prago_cli.two_view import normalise_keypoints
+    from prago_cli.stages.two_view import normalise_keypoints
 
     return lambda xy: normalise_keypoints(camera, xy)
 

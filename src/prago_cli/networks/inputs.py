@@ -13,6 +13,7 @@ from typing import Callable
 
 import numpy as np
 
+from prago_cli.geometry.midpoint import midpoint_depths
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.geometry.rotations import canonical_quat, matrix_to_quat, skew
 
@@ -50,21 +51,6 @@ def pose_vector(pose: Rigid3) -> np.ndarray:
     return np.r_[canonical_quat(matrix_to_quat(pose.R)), t].astype(np.float32)
 
 
-def _midpoint_depths(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Depths along both rays of the midpoint triangulation, ``x2 ~ R x1 + t`` (K,) each."""
-    r1 = np.c_[x1, np.ones(len(x1))]
-    r2 = np.c_[x2, np.ones(len(x2))] @ R  # camera-2 rays in camera-1 axes
-    c2 = -R.T @ t
-    a11 = (r1 * r1).sum(1)
-    a12 = -(r1 * r2).sum(1)
-    a22 = (r2 * r2).sum(1)
-    b1 = r1 @ c2
-    b2 = -(r2 @ c2)
-    det = a11 * a22 - a12 * a12
-    det = np.where(np.abs(det) < 1e-12, 1e-12, det)
-    return (b1 * a22 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
-
-
 def detection_features(
     pose: Rigid3, boxes1: np.ndarray, boxes2: np.ndarray, size1: tuple[int, int], size2: tuple[int, int],
     u1: np.ndarray, u2: np.ndarray, focal: float,
@@ -98,7 +84,7 @@ def detection_features(
     out[:, 13] = np.clip(np.sqrt(num / np.maximum(den, 1e-300)) * focal / 20.0, 0.0, 5.0)
     Rpi = 2.0 * np.outer(t, t) - np.eye(3)
     for k, (Rk, tk) in enumerate(((R, t), (R, -t), (Rpi @ R, t), (Rpi @ R, -t))):
-        d1, d2 = _midpoint_depths(Rk, tk, u1, u2)
+        d1, d2, *_ = midpoint_depths(Rigid3(Rk, tk), u1, u2)
         out[:, 14 + 2 * k] = np.tanh(d1 / 5.0)
         out[:, 15 + 2 * k] = np.tanh(d2 / 5.0)
     return out
@@ -149,7 +135,7 @@ def build_graph(
 
 
 def graph_from_poser(graph, source: str = "feature_5pt"):
-    """A :class:`NetGraph` from a :class:`~prago_cli.io.posernet_json.PoserGraph` plus the ground truth.
+    """A :class:`NetGraph` from a :class:`~prago_cli.lab.posernet_json.PoserGraph` plus the ground truth.
 
     Returns (NetGraph, (P, 7) ground-truth pose vectors with metric t, (P,) edge indices used) for the
     edges that have ``source``.

@@ -7,7 +7,7 @@ relative rotations, but the network is *not* gauge-equivariant: its node inputs 
 ``R_i`` and the node costs' entries, and its updates multiply on the right. It therefore reads each
 camera's orientation in the frame it is started in and learns what orientations are usual there. The
 start must always be in the same frame as in training: IRLS's, where the best-connected camera (by
-support-weighted degree) is the identity, both in :func:`prago_cli.networks.data.irls_start` and in
+support-weighted degree) is the identity, both in :func:`prago_cli.lab.data.irls_start` and in
 ``prago run`` (``tests/test_rotation_averaging.py`` pins that both fix this gauge). Started in another
 frame it averages worse (150 held-out synthetic graphs, ``rago_separate``: median per-graph error 8.1
 degrees from IRLS's frame, 19.1 from a rotated one). In that frame, handheld cameras are upright and

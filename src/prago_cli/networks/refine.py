@@ -78,7 +78,7 @@ class RefineNet(nn.Module):
         self.hidden = hidden
         self.max_delta = max_delta  # radians: largest continuous rotation correction
         # the input pose is kept when the keep logit exceeds this; set after training on the validation
-        # split (:func:`prago_cli.networks.train.calibrate_keep_threshold`) and recorded in the card
+        # split (:func:`prago_cli.lab.train.calibrate_keep_threshold`) and recorded in the card
         self.keep_threshold = 0.0
         self.node_enc = MLP([NODE_DIM, hidden, hidden], final_activation=True)
         self.edge_enc = MLP([POSE_DIM + DET_DIM + PAIR_DIM, hidden, hidden], final_activation=True)

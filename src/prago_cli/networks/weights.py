@@ -40,7 +40,11 @@ CONTRACTS = {
 }
 
 
+WEIGHTS_ENV = "PRAGO_WEIGHTS_DIR"
+
+
 def sha256(path: Path) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -48,15 +52,24 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def default_weights_dir() -> Path | None:
-    """The first existing weights folder (see module docstring), or None."""
-    env = os.environ.get("PRAGO_WEIGHTS_DIR")
-    candidates = [Path(env)] if env else []
+def weights_search_path() -> list[tuple[str, Path]]:
+    """Where weights are looked for, in order, as ``(origin, folder)``: ``$PRAGO_WEIGHTS_DIR``, the package data
+    of an installed wheel, the repository's ``weights/`` (an editable install). ``prago info`` shows this list."""
+    out: list[tuple[str, Path]] = []
+    env = os.environ.get(WEIGHTS_ENV)
+    if env:
+        out.append((f"${WEIGHTS_ENV}", Path(env)))
     here = Path(__file__).resolve()
-    candidates += [here.parents[1] / "_weights", here.parents[3] / "weights"]
-    for c in candidates:
-        if (c / "manifest.json").is_file():
-            return c
+    out.append(("package data prago_cli/_weights", here.parents[1] / "_weights"))
+    out.append(("repository weights/", here.parents[3] / "weights"))
+    return out
+
+
+def default_weights_dir() -> Path | None:
+    """The first folder of :func:`weights_search_path` that holds a manifest, or None."""
+    for _origin, folder in weights_search_path():
+        if (folder / "manifest.json").is_file():
+            return folder
     return None
 
 

@@ -1,0 +1,111 @@
+"""What every ``prago`` command shares: click's context settings, the stderr console, the one-line error and
+its exit code, the progress bar, COLMAP's log level. The one place of the command line that knows them
+(the library returns data and raises :class:`~prago_cli.errors.PragoError`; see :mod:`prago_cli.errors`).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import traceback
+from pathlib import Path
+from typing import Any, NoReturn
+
+from prago_cli.errors import EXIT_INTERNAL, PragoError
+
+CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+
+
+def single_thread_blas() -> None:
+    """One OpenBLAS thread for this process, unless the user set it (call before numpy loads; no effect after).
+
+    A run's matrices are small or, in matching, memory-bound: measured on two cores, a second OpenBLAS
+    thread made runs slower (it spins waiting for work, taking a core from OpenCV and from the networks'
+    worker process). With one thread the classical path on the example ran 0.1-0.35 s faster (three
+    sittings, e.g. 1.88 s -> 1.63 s) and matching on four fountain subsets 3.07 s -> 2.46 s.
+    """
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def console():
+    """The rich console of logs and progress: stderr, no highlighting."""
+    from rich.console import Console
+
+    return Console(stderr=True, highlight=False)
+
+
+def fail(err: Exception, verbose: int = 0) -> NoReturn:
+    """Print one line for the error and exit with its documented code.
+
+    Messages are printed escaped, never as rich markup: paths and values may hold brackets (``[i]``, ``[/]``,
+    ``prago[plot]``).
+    """
+    from rich.markup import escape
+
+    out = console()
+    if isinstance(err, PragoError):
+        out.print(f"[bold red]error:[/] {escape(str(err))}", soft_wrap=True)
+        sys.exit(err.exit_code)
+    if verbose:
+        traceback.print_exc()
+    out.print(f"[bold red]internal error:[/] {escape(type(err).__name__ + ': ' + str(err))} (rerun with -v for the traceback)", soft_wrap=True)
+    sys.exit(EXIT_INTERNAL)
+
+
+def silence_colmap(verbose: int) -> None:
+    """COLMAP's own logs only with ``-vv``."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 0 if verbose >= 2 else 2
+
+
+def require_plotting(png: Path) -> None:
+    """Fail before any work when --plot cannot be served; the message names ``pip install prago[plot]``."""
+    from prago_cli.errors import InputError
+    from prago_cli.plots import require_matplotlib
+
+    require_matplotlib()
+    if not Path(png).absolute().parent.is_dir():
+        raise InputError("the folder of the plot does not exist", path=Path(png).absolute().parent)
+
+
+class ProgressUI:
+    """Adapts ``progress(stage, done, total)`` callbacks to a rich progress bar on stderr."""
+
+    LABELS = {
+        "inputs": "reading inputs", "features": "extracting features", "matching": "matching pairs",
+        "two_view": "5-point per pair", "view_graph": "view graph", "rotation_averaging": "rotation averaging",
+        "translation_averaging": "translation averaging", "triangulation": "triangulation",
+        "bundle_adjustment": "bundle adjustment", "refinement": "pose refinement network",
+    }
+
+    def __init__(self, enabled: bool, remaining: bool = False):
+        self.enabled = enabled
+        self.remaining = remaining  # also an estimate of the time left (long runs of known size)
+        self.progress = None
+        self.tasks: dict[str, Any] = {}
+
+    def __enter__(self) -> "ProgressUI":
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            columns = [TextColumn("{task.description:<24}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
+            if self.remaining:
+                columns.append(TimeRemainingColumn())
+            self.progress = Progress(*columns, console=console(), transient=True)
+            self.progress.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.progress is not None:
+            self.progress.__exit__(*exc)
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if self.progress is None:
+            return
+        if stage not in self.tasks:
+            self.tasks[stage] = self.progress.add_task(self.LABELS.get(stage, stage), total=total or None)
+        task = self.tasks[stage]
+        if total:
+            self.progress.update(task, completed=done, total=total)

@@ -1,0 +1,325 @@
+"""The ``prago`` group and its main commands, ``prago run`` and ``prago eval``: parse options, call the library,
+render results.
+
+Only the command line knows about rich, colours and exit codes (:mod:`prago_cli.cli._common`; the codes are
+:mod:`prago_cli.errors`'). Logs and progress go to stderr; ``--json`` puts a machine-readable summary on stdout.
+``detect``, ``export`` and ``info`` live in :mod:`prago_cli.cli.tools`; the lab's commands (``synth``, ``train``,
+``bench``) are imported only when one of them is called, so ``prago run`` never imports :mod:`prago_cli.lab`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from prago_cli import __version__
+from prago_cli.cli._common import CONTEXT_SETTINGS, ProgressUI, console, fail, require_plotting, silence_colmap, single_thread_blas
+
+
+class _LazyGroup(click.Group):
+    """A group whose lab commands are imported when called (or listed by ``--help``), not at start-up."""
+
+    LAZY = {"synth": ("prago_cli.lab.synth.commands", "synth"), "train": ("prago_cli.lab.commands", "train_cmd"),
+            "bench": ("prago_cli.lab.commands", "bench_cmd")}
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(set(super().list_commands(ctx)) | set(self.LAZY))
+
+    def get_command(self, ctx: click.Context, name: str):
+        if name in self.LAZY and name not in self.commands:
+            module, attr = self.LAZY[name]
+            self.add_command(getattr(importlib.import_module(module), attr), name)
+        return super().get_command(ctx, name)
+
+
+@click.group(cls=_LazyGroup, context_settings=CONTEXT_SETTINGS)
+@click.version_option(__version__, prog_name="prago")
+def main() -> None:
+    """prago: Structure-from-Motion initialisation for a few wide-baseline images, from objectness boxes.
+
+    \b
+    Exit codes: 0 ok, 1 internal error, 2 bad command line, 3 bad input,
+    4 output exists (use --overwrite), 5 nothing could be reconstructed, 6 network weights missing/corrupt.
+    """
+    single_thread_blas()
+
+
+@main.command("run", context_settings=CONTEXT_SETTINGS)
+@click.argument("images", type=click.Path(path_type=Path))
+@click.argument("boxes", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "output", required=True, type=click.Path(path_type=Path), help="Output folder: OUT/0, OUT/1, ... (one COLMAP model per component) and OUT/prago_run.json.")
+@click.option("--camera-model", type=str, default=None, help="COLMAP camera model for all images (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, ...).")
+@click.option("--camera-params", type=str, default=None, help='Its parameters in COLMAP order, e.g. "fx,fy,cx,cy" for PINHOLE.')
+@click.option("--cameras-file", type=click.Path(path_type=Path), default=None, help='Per-image intrinsics: JSON {"<image>": {"model": ..., "params": [...]}, "*": {...}} or a COLMAP model folder.')
+@click.option("--clip-boxes", is_flag=True, help="Clip boxes that stick out of their image instead of failing.")
+@click.option("--min-box-matches", type=click.IntRange(1), default=3, show_default=True, help="Matched boxes for a pair to be a view-graph edge.")
+@click.option("--attach-min-inliers", type=click.IntRange(0), default=6, show_default=True, help="Cameras that no verified pair reaches are attached through pairs with this many 5-point inliers (rough poses, listed in prago_run.json); 0: leave them out.")
+@click.option("--keypoints", type=click.Choice(["in_boxes", "all"]), default="all", show_default=True, help="Matches given to the 5-point solver: all putative matches, or only those inside matched boxes (the paper's input).")
+@click.option("--rotation-averaging", type=click.Choice(["auto", "prago", "irls", "glomap"]), default="auto", show_default=True, help="Rotation averaging: the PRAGO network (started from IRLS), robust L1+IRLS (Geman-McClure) or GLOMAP's averager; auto: prago whenever the weights load, else irls.")
+@click.option("--refine/--no-refine", "refine", default=None, help="Refine the relative poses with the PRAGO network (default: whenever the weights load).")
+@click.option("--weights", "weights_dir", type=click.Path(path_type=Path), default=None, help="Folder of PRAGO weights (default: $PRAGO_WEIGHTS_DIR, else the installed ones).")
+@click.option("--features", "feature_method", type=click.Choice(["auto", "sift", "asift"]), default="auto", show_default=True, help="Local features: SIFT, then affine-simulated SIFT for the pairs between the parts of the view graph that SIFT leaves apart (auto); SIFT alone; or affine-simulated SIFT everywhere (more matches between views far apart; slower, less precise).")
+@click.option("--max-features", type=click.IntRange(100), default=None, help="Strongest detections kept per image  [default: 8000 for sift and auto's SIFT pass, 4000 for asift]")
+@click.option("--bundle-adjust", is_flag=True, help="Refine each model with pycolmap's bundle adjustment before writing it.")
+@click.option("--database", type=click.Path(path_type=Path), default=None, help="Also write a COLMAP database (keypoints, matches, two-view geometries) here.")
+@click.option("--output-format", type=click.Choice(["bin", "txt"]), default="bin", show_default=True, help="COLMAP model format.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed: runs with the same inputs and seed give the same output.")
+@click.option("--threads", type=click.IntRange(1), default=2, show_default=True, help="Worker threads.")
+@click.option("--config", "config_path", type=click.Path(path_type=Path), default=None, help="Start from the configuration of a previous run (its OUT/prago_run.json) or a JSON config; options given here override it.")
+@click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=VALUE", help="Set any configuration field (repeatable), e.g. --set two_view.threshold_px=1.5; applied last.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing output folder (and database).")
+@click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
+@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Also draw the view graph and camera frusta of the largest model to this PNG (needs matplotlib: pip install prago[plot]).")
+@click.option("-v", "--verbose", count=True, help="More detail on stderr (-vv: also COLMAP's own logs).")
+@click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr.")
+def run_cmd(images: Path, boxes: Path, output: Path, database, output_format, config_path, overrides, overwrite, as_json, plot, verbose, quiet,
+            **options) -> None:
+    """Reconstruct IMAGES (a folder) with the objectness boxes in BOXES (prago-boxes/1 or COCO JSON)."""
+    loader = None
+    try:
+        from prago_cli.errors import OutputExistsError
+
+        if output.exists() and not overwrite:
+            raise OutputExistsError("output already exists (pass --overwrite to replace it)", path=output)
+        if database is not None and database.exists() and not overwrite:
+            raise OutputExistsError("database already exists (pass --overwrite to replace it)", path=database)
+        if config_path is None and not overrides:
+            # the default path: the networks' worker process starts importing torch before the pipeline's
+            # own imports, and overlaps them
+            loader = _start_loading(options["refine"], options["rotation_averaging"], options["weights_dir"])
+        cfg = _run_config(click.get_current_context(), options, config_path, overrides)
+        if loader is None:
+            loader = _start_loading(cfg.networks.refine, cfg.rotation.method, cfg.networks.weights_dir)
+        silence_colmap(verbose)
+        if plot is not None:
+            require_plotting(plot)
+        summary = _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot, loader)
+    except Exception as err:  # noqa: BLE001 - every failure gets one line and an exit code
+        fail(err, verbose)
+    finally:
+        if loader is not None:
+            loader.close()
+    if as_json:
+        click.echo(json.dumps(summary, indent=1, default=str))
+
+
+def _start_loading(refine, rotation_averaging, weights_dir):
+    from prago_cli.networks.worker import start_loading
+
+    mode = refine if isinstance(refine, str) else ("auto" if refine is None else ("on" if refine else "off"))
+    return start_loading(mode, rotation_averaging, weights_dir)
+
+
+# ``prago run``'s options -> the configuration fields they set
+_OPTION_FIELDS = {
+    "seed": [("seed", None)], "threads": [("num_threads", None), ("features", "num_threads"), ("matching", "num_threads")],
+    "clip_boxes": [("boxes", "clip")], "camera_model": [("cameras", "camera_model")], "camera_params": [("cameras", "camera_params")],
+    "cameras_file": [("cameras", "cameras_file")], "feature_method": [("features", "method")], "max_features": [("features", "max_num_features")],
+    "min_box_matches": [("box_association", "min_box_matches")], "attach_min_inliers": [("view_graph", "attach_min_inliers")],
+    "keypoints": [("two_view", "keypoints")], "rotation_averaging": [("rotation", "method")], "refine": [("networks", "refine")],
+    "weights_dir": [("networks", "weights_dir")], "bundle_adjust": [("bundle_adjust", "enabled")],
+}
+
+
+def _run_config(ctx: click.Context, options: dict[str, Any], config_path: Path | None, overrides: tuple[str, ...]):
+    """The run's configuration: the defaults, or ``--config``'s; then every option given on the command line
+    (with ``--config``, only those the user typed override it); then ``--set``, in order."""
+    from prago_cli.config import RunConfig, apply_overrides, load_config
+    from prago_cli.errors import InputError
+    from prago_cli.io.cameras import parse_camera_params
+
+    values = dict(options)
+    values["camera_params"] = parse_camera_params(values["camera_params"]) if values["camera_params"] else None
+    values["refine"] = "auto" if values["refine"] is None else ("on" if values["refine"] else "off")
+    values["weights_dir"] = str(values["weights_dir"]) if values["weights_dir"] is not None else None
+    if values["cameras_file"] is not None and not values["cameras_file"].exists():
+        raise InputError("cameras file not found", path=values["cameras_file"])
+    cfg = load_config(config_path) if config_path is not None else RunConfig()
+    given = {k for k in values if config_path is None or ctx.get_parameter_source(k) not in (click.core.ParameterSource.DEFAULT, None)}
+    top: dict[str, Any] = {}
+    stages: dict[str, dict[str, Any]] = {}
+    for option in sorted(given):
+        for section, name in _OPTION_FIELDS[option]:
+            if name is None:
+                top[section] = values[option]
+            else:
+                stages.setdefault(section, {})[name] = values[option]
+    cfg = cfg.replace(**top, **stages)
+    return apply_overrides(cfg, overrides)
+
+
+def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot=None, loader=None) -> dict:
+    from rich.markup import escape
+
+    from prago_cli.io.colmap_model import model_to_reconstruction, write_models
+    from prago_cli.pipeline import run
+    from prago_cli.report import run_summary
+
+    out = console()
+    with ProgressUI(not quiet and sys.stderr.isatty()) as progress:
+        result = run(images, boxes, cfg, progress=progress, preload=loader)
+    if not quiet:
+        for w in result.warnings:
+            out.print(f"[yellow]warning:[/] {escape(w)}", soft_wrap=True)
+    recs = [model_to_reconstruction(m, result.images, result.cameras, result.features) for m in result.models]
+    paths = [Path(output) / str(k) for k in range(len(recs))]
+    summary = run_summary(result, paths)
+    if database is not None:
+        from prago_cli.io.colmap_db import write_database
+
+        write_database(database, result, overwrite=overwrite)
+        summary["database"] = str(database)
+    write_models(output, recs, summary, output_format=output_format, overwrite=overwrite)
+    if plot is not None:
+        from prago_cli.plots import plot_run
+
+        plot_run(result, plot)
+    if not quiet:
+        _render_run(out, result, summary, output, verbose)
+    return summary
+
+
+def _render_run(console, result, summary: dict, output: Path, verbose: int) -> None:
+    from rich.markup import escape
+    from rich.table import Table
+
+    s = result.stats
+    console.print(
+        f"{s['num_images']} images ({s['num_images_with_boxes']} with boxes), {s['num_pairs']} pairs, "
+        f"{s['num_candidate_edges']} passed box matching and the 5-point check, {s['num_edges']} edges in the view graph"
+    )
+    affine = s.get("affine_pass") or {}
+    if affine.get("pairs"):
+        console.print(f"affine-simulated SIFT on the {affine['pairs']} pairs between the parts SIFT left apart "
+                      f"({affine['images']} images): {affine['pairs_improved']} better estimates")
+    table = Table(title=None, show_edge=False)
+    for col in ("model", "images", "points3D", "track length", "reproj. error (px)"):
+        table.add_column(col, justify="right")
+    for m in summary["models"]:
+        table.add_row(f"{output}/{m['index']}", str(m["num_images"]), str(m["num_points3D"]),
+                      f"{m['mean_track_length']:.2f}", f"{m['mean_reprojection_error_px']:.2f}")
+    console.print(table)
+    for name, info in summary["images"].items():
+        if info["model"] is None:
+            console.print(f"[yellow]left out:[/] {escape(name)}: {escape(info['reason'])}", soft_wrap=True)
+    t = result.timings
+    if verbose:
+        console.print("timings: " + ", ".join(f"{k} {v:.2f}s" for k, v in t.items()))
+    else:
+        console.print(f"done in {t.get('total', 0.0):.1f} s")
+    if summary["models"]:
+        known = all(result.cameras[k].known for k in result.models[0].image_ids)
+        fix = " --BundleAdjustment.refine_focal_length 0 --BundleAdjustment.refine_extra_params 0" if known else ""
+        console.print(f"next: mkdir -p {output}_ba && colmap bundle_adjuster --input_path {output}/0 --output_path {output}_ba{fix}", soft_wrap=True, markup=False)
+
+
+@main.command("eval", context_settings=CONTEXT_SETTINGS)
+@click.argument("pred", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--gt", "gt", required=True, type=click.Path(path_type=Path), help="Ground-truth COLMAP model (text or binary).")
+@click.option("--images", "image_list", type=click.Path(path_type=Path), default=None, help="Text file with the image names the run was given (default: prago_run.json beside PRED, else all GT images).")
+@click.option("--summary", is_flag=True, help="Over several PRED runs: the paper's table (median over graphs of the per-graph mean error, share of graphs below thresholds).")
+@click.option("--fold-translation", is_flag=True, help="Fold relative translation errors, min(e, 180 - e), for comparison with two-view benchmarks.")
+@click.option("--json", "as_json", is_flag=True, help="Print the metrics, with their definitions, as JSON on stdout.")
+@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Also draw the per-camera rotation and position error histograms (natural and log) to this PNG (needs matplotlib: pip install prago[plot]).")
+@click.option("-v", "--verbose", count=True)
+def eval_cmd(pred: tuple[Path, ...], gt: Path, image_list, summary: bool, fold_translation: bool, as_json: bool, plot, verbose: int) -> None:
+    """Score the poses of PRED (a COLMAP model, or a folder of sub-models 0, 1, ...) against GT."""
+    try:
+        from prago_cli.evaluation import EvalConfig, evaluate_model_dir, summarize
+
+        silence_colmap(verbose)
+        cfg = EvalConfig(fold_translation=fold_translation)
+        if len(pred) > 1 and not summary:
+            raise click.UsageError("several PRED folders need --summary")
+        if plot is not None:
+            require_plotting(plot)
+        names_override = _read_image_list(image_list) if image_list else None
+        results = []
+        for p in pred:
+            names = names_override if names_override is not None else _run_image_names(p)
+            results.append(evaluate_model_dir(gt, p, names, cfg))
+        out: dict[str, Any] = summarize(results) if summary else results[0]
+        if summary:
+            out["runs"] = [{"path": str(p), **{k: r[k] for k in ("n_images", "n_registered", "rot_mean_deg", "rot_median_deg", "pos_mean_m", "pos_median_m")}} for p, r in zip(pred, results)]
+        if plot is not None:
+            from prago_cli.plots import plot_eval
+
+            plot_eval(results if summary else out, plot)
+    except click.UsageError:
+        raise
+    except Exception as err:  # noqa: BLE001
+        fail(err, verbose)
+        return
+    if as_json:
+        click.echo(json.dumps(out, indent=1, default=str))
+    else:
+        _render_eval(console(), out, summary)
+
+
+def _read_image_list(path: Path) -> list[str]:
+    from prago_cli.errors import InputError
+
+    try:
+        names = [l.strip() for l in Path(path).read_text().splitlines() if l.strip() and not l.startswith("#")]
+    except OSError as e:
+        raise InputError(f"cannot read image list: {e.strerror}", path=path) from None
+    if not names:
+        raise InputError("image list is empty", path=path)
+    return names
+
+
+def _run_image_names(pred: Path) -> list[str] | None:
+    """The images a prago run was given, from prago_run.json in PRED or its parent."""
+    for cand in (Path(pred) / "prago_run.json", Path(pred).parent / "prago_run.json"):
+        if cand.is_file():
+            try:
+                return sorted(json.loads(cand.read_text())["images"])
+            except (ValueError, KeyError, TypeError):
+                return None
+    return None
+
+
+def _render_eval(console, out: dict, summary: bool) -> None:
+    from rich.table import Table
+
+    if summary:
+        table = Table(show_edge=False, title=f"{out['n_graphs']} graphs, registration rate {100 * (out['registration_rate'] or 0):.0f} %")
+        rot, pos = out["rot_pct_below"], out["pos_pct_below"]
+        for k in rot:
+            table.add_column(f"<{k}°", justify="right")
+        table.add_column("η rot", justify="right")
+        for k in pos:
+            table.add_column(f"<{k} m", justify="right")
+        table.add_column("η pos", justify="right")
+        fmt = lambda v: "-" if v is None else f"{v:.1f}"
+        table.add_row(*[fmt(v) for v in rot.values()], _num(out["rot_median_graph_mean_deg"], "°"),
+                      *[fmt(v) for v in pos.values()], _num(out["pos_median_graph_mean_m"], " m"))
+        console.print(table)
+        console.print("η: median over graphs of the per-graph mean error; columns: % of graphs whose mean error is below the threshold")
+        return
+    console.print(f"registered {out['n_registered']} of {out['n_images']} images")
+    table = Table(show_edge=False)
+    for col in ("metric", "mean", "median"):
+        table.add_column(col, justify="right")
+    table.add_row("rotation error (deg)", _num(out["rot_mean_deg"]), _num(out["rot_median_deg"]))
+    table.add_row("position error (GT units)", _num(out["pos_mean_m"]), _num(out["pos_median_m"]))
+    console.print(table)
+    parts = []
+    for key, label in (("rra", "RRA"), ("rta", "RTA"), ("auc_max", "AUC")):
+        vals = out.get(key) or {}
+        parts.append(" ".join(f"{label}@{k}={_num(v)}" for k, v in vals.items()))
+    console.print("  ".join(parts))
+
+
+def _num(v, unit: str = "") -> str:
+    return "-" if v is None else f"{v:.3f}{unit}"
+
+
+from prago_cli.cli.tools import register as _register_tools  # noqa: E402 - the commands around the pipeline
+
+_register_tools(main)

@@ -1,0 +1,101 @@
+"""``prago train`` and ``prago bench``: click commands (registered lazily on the main group by :mod:`prago_cli.cli.main`)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from prago_cli.cli._common import CONTEXT_SETTINGS, console as _console, fail
+
+
+@click.command("train", context_settings=CONTEXT_SETTINGS)
+@click.option("--config", "config_path", type=click.Path(path_type=Path, exists=True), default=None, help="JSON training config (default: weights/train_config.json, the recorded one).")
+@click.option("--workdir", type=click.Path(path_type=Path), default=Path("train_work"), show_default=True, help="Data, checkpoints and logs; rerunning resumes.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None, help="Where to export the weights (default: WORKDIR/weights).")
+@click.option("--train-data", type=click.Path(path_type=Path), default=None, help="PoserNet-format training graphs (default: generated with prago synth into WORKDIR).")
+@click.option("--val-data", type=click.Path(path_type=Path), default=None, help="Validation graphs (default: generated, held-out scene family).")
+@click.option("--max-minutes", type=float, default=None, help="Stop after this long (resume later with the same command).")
+@click.option("-q", "--quiet", is_flag=True)
+def train_cmd(config_path, workdir, output, train_data, val_data, max_minutes, quiet) -> None:
+    """Train the PRAGO networks on synthetic graphs (CPU), resumable, and export TorchScript weights."""
+    try:
+        from prago_cli.lab.pipeline_train import train_and_export
+
+        summary = train_and_export(config_path, workdir, output, train_data, val_data, max_minutes,
+                                   log=(lambda m: None) if quiet else (lambda m: _console().print(m, soft_wrap=True, markup=False)))
+    except Exception as err:  # noqa: BLE001
+        fail(err)
+        return
+    click.echo(json.dumps(summary, indent=1, default=str))
+
+
+@click.command("bench", context_settings=CONTEXT_SETTINGS)
+@click.argument("graphs", type=click.Path(path_type=Path))
+@click.option("--split", type=click.Choice(["train", "test"]), default="test", show_default=True)
+@click.option("--limit", type=click.IntRange(1), default=None, help="Only the first N graphs.")
+@click.option("--weights", "weights_dir", type=click.Path(path_type=Path), default=None, help="Weights folder (default: the installed ones).")
+@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Edge-error histograms before and after refinement and the transfer matrix (PNG), as the paper's Fig. 3.")
+@click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes (results do not depend on it).")
+@click.option("--oracle", is_flag=True, help="Also the ground-truth bounds of refinement: raw edges above 150 or 30 degrees set to their true pose, "
+              "or those above 30 degrees weighted 1e-6, or replaced by their box-centre 5-point estimate (bb_centre_5pt) where they have one, "
+              "each through IRLS + BATA; and how good those box-centre estimates are.")
+@click.option("--json", "as_json", is_flag=True, help="Per pipeline the keys of `prago eval --summary`, plus edges_over_150_deg_pct.")
+def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, oracle, as_json) -> None:
+    """The paper's Tables 1 and 3 on PoserNet-format graphs: raw and refined inputs through each averager."""
+    try:
+        from prago_cli.errors import InputError
+        from prago_cli.lab.benchmark import run_bench
+        from prago_cli.networks.weights import load_modules
+
+        if not Path(graphs).is_file():
+            raise InputError("graphs file not found", path=graphs)
+        nets = load_modules(weights_dir, names=("refine", "rago", "refine_separate", "rago_separate"))
+        import pycolmap
+
+        pycolmap.logging.minloglevel = 2
+        out = run_bench(graphs, nets, split, limit, workers=workers, oracles=oracle)
+        if plot:
+            from prago_cli.lab.plots import plot_refinement
+
+            plot_refinement(out, plot)
+    except Exception as err:  # noqa: BLE001
+        fail(err)
+        return
+    out.pop("edge_errors_deg", None)
+    if as_json:
+        click.echo(json.dumps(out, indent=1, default=float))
+        return
+    _render(out)
+
+
+def _render(out: dict) -> None:
+    from rich.table import Table
+
+    console = _console()
+    if not console.is_terminal:  # a log file: the whole table, not squeezed into 80 columns
+        console.width = max(console.width, 140)
+    table = Table(title=f"{out['n_graphs']} graphs", show_edge=False)
+    cols = ["pipeline", "η rot", "<3°", "<5°", "<10°", "<30°", "<45°", "η pos", "<0.05", "<0.1", "<0.25", "<0.5", "<0.75"]
+    table.add_column(cols[0], no_wrap=True)
+    for c in cols[1:]:
+        table.add_column(c, justify="right")
+    for name, s in out["pipelines"].items():
+        rot, pos = s["rot_pct_below"], s["pos_pct_below"]
+        table.add_row(name, f"{s['rot_median_graph_mean_deg']:.2f}°", *[f"{rot[k]:.1f}" for k in rot], f"{s['pos_median_graph_mean_m']:.2f} m", *[f"{pos[k]:.1f}" for k in pos])
+    console.print(table)
+    if "edges_over_150_deg_pct" in out:
+        e = out["edges_over_150_deg_pct"]
+        w = out["accurate_edges_worsened_pct"]
+        console.print(f"edges above 150°: raw {e['raw']:.2f} %, refined {e['refined']:.2f} %; "
+                      f"edges under 1° that end above 2°: {w['value']:.2f} % of {w['num_accurate_edges']}")
+    if "oracle_graphs_needing_an_edge_over_30_deg_pct" in out:
+        console.print(f"graphs with a camera that only edges above 30° reach: {out['oracle_graphs_needing_an_edge_over_30_deg_pct']:.1f} %")
+        b = out["oracle_box_estimates_on_edges_over_30_deg"]
+        if b["num_edges"]:
+            median = "-" if b["median_error_deg"] is None else f"{b['median_error_deg']:.1f}°"
+            under = "-" if b["under_10_deg_pct_of_edges"] is None else f"{b['under_10_deg_pct_of_edges']:.1f} %"
+            console.print(f"raw edges above 30°: {b['num_edges']}; {b['with_estimate_pct']:.1f} % have a box-centre 5-point estimate, "
+                          f"median error {median}; under 10° for {under} of them")

@@ -1,0 +1,327 @@
+"""The command line on the shipped example: outputs, exit codes, bad inputs, the COLMAP hand-off."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from click.testing import CliRunner
+
+from prago_cli.cli import main
+from prago_cli.errors import EXIT_INPUT, EXIT_NO_RECONSTRUCTION, EXIT_OUTPUT_EXISTS
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "tum_fr3_office"
+INTRINSICS = ["--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6"]
+
+
+def invoke(args: list[str]):
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def example_run(tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("run") / "sparse"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--json", "-q"])
+    assert res.exit_code == 0, res.stderr
+    return out, json.loads(res.stdout)
+
+
+@pytest.fixture()
+def example_copy(tmp_path) -> Path:
+    dst = tmp_path / "ex"
+    shutil.copytree(EXAMPLE, dst)
+    return dst
+
+
+def _one_line_error(res) -> str:
+    lines = [l for l in res.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith("error:")
+    return lines[0]
+
+
+def test_run_writes_a_complete_model(example_run):
+    out, summary = example_run
+    assert sorted(p.name for p in out.iterdir()) == ["0", "prago_run.json"]
+    rec = pycolmap.Reconstruction(str(out / "0"))
+    assert rec.num_reg_images() == 8
+    assert rec.num_points3D() > 300
+    assert all(p.track.length() >= 2 for p in rec.points3D.values())
+    assert summary["num_registered"] == 8 and summary["models"][0]["path"] == str(out / "0")
+    on_disk = json.loads((out / "prago_run.json").read_text())
+    assert on_disk["num_registered"] == 8
+    assert set(on_disk["timings_s"]) >= {"features", "matching", "two_view", "rotation_averaging", "translation_averaging", "triangulation", "total"}
+    assert on_disk["config"]["cameras"]["camera_model"] == "PINHOLE"
+    # peak memory: the process's after each timed stage (never decreasing: a peak so far), and the networks'
+    # worker's when they ran in one (None when they loaded in this process)
+    mem = on_disk["stats"]["peak_rss_mb"]
+    order = [k for k in on_disk["timings_s"] if k in mem["process_after_stage"]]
+    assert set(order) >= {"features", "matching", "two_view", "triangulation"}
+    peaks = [mem["process_after_stage"][k] for k in order]
+    assert peaks[0] > 50 and peaks == sorted(peaks)
+    assert mem["networks_worker"] is None or mem["networks_worker"] > 50
+
+
+def test_eval_scores_the_example(example_run):
+    out, _ = example_run
+    res = invoke(["eval", "--gt", EXAMPLE / "gt", out, "--json"])
+    assert res.exit_code == 0, res.stderr
+    ev = json.loads(res.stdout)
+    assert ev["n_images"] == 8 and ev["n_registered"] == 8
+    assert ev["rot_mean_deg"] < 2.0  # measured 0.45 deg; a broken convention gives tens of degrees
+    assert ev["pos_mean_m"] < 0.1
+    for key in ("rot_median_deg", "pos_median_m", "rra", "rta", "auc_max", "definitions"):
+        assert key in ev
+
+
+def test_eval_summary_over_runs(example_run):
+    out, _ = example_run
+    res = invoke(["eval", "--summary", "--gt", EXAMPLE / "gt", out, out, "--json"])
+    assert res.exit_code == 0, res.stderr
+    s = json.loads(res.stdout)
+    assert s["n_graphs"] == 2 and s["registration_rate"] == 1.0
+    assert set(s["rot_pct_below"]) == {"3", "5", "10", "30", "45"}
+    assert set(s["pos_pct_below"]) == {"0.05", "0.1", "0.25", "0.5", "0.75"}
+
+
+def test_pycolmap_bundle_adjustment_converges(example_run, tmp_path):
+    out, _ = example_run
+    rec = pycolmap.Reconstruction(str(out / "0"))
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        cfg.add_image(image_id)
+    cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = False
+    opts.refine_extra_params = False
+    summary = pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+    assert summary.is_solution_usable()
+    assert summary.termination_type == pycolmap.BundleAdjustmentTerminationType.CONVERGENCE
+
+
+@pytest.mark.skipif(shutil.which("colmap") is None, reason="colmap binary not installed")
+def test_colmap_bundle_adjuster_converges(example_run, tmp_path):
+    out, _ = example_run
+    ba = tmp_path / "ba"
+    ba.mkdir()
+    proc = subprocess.run(
+        ["colmap", "bundle_adjuster", "--input_path", str(out / "0"), "--output_path", str(ba),
+         "--BundleAdjustment.refine_focal_length", "0", "--BundleAdjustment.refine_extra_params", "0"],
+        capture_output=True, text=True, timeout=300,
+    )
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, log
+    assert "Termination : Convergence" in log
+    assert pycolmap.Reconstruction(str(ba)).num_reg_images() == 8
+
+
+def test_run_is_deterministic(example_run, tmp_path):
+    out, _ = example_run
+    again = tmp_path / "again"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", again, *INTRINSICS, "-q"])
+    assert res.exit_code == 0
+    a, b = pycolmap.Reconstruction(str(out / "0")), pycolmap.Reconstruction(str(again / "0"))
+    for image_id in a.reg_image_ids():
+        np.testing.assert_array_equal(a.image(image_id).cam_from_world().matrix(), b.image(image_id).cam_from_world().matrix())
+    assert a.num_points3D() == b.num_points3D()
+
+
+def test_existing_output_is_kept_unless_overwrite(example_run, tmp_path):
+    out = tmp_path / "exists"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS])
+    assert res.exit_code == EXIT_OUTPUT_EXISTS
+    assert "exists" in _one_line_error(res)
+    assert (out / "keep.txt").read_text() == "mine"
+
+
+def test_overwrite_and_text_output(tmp_path):
+    out = tmp_path / "sparse"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--overwrite", "--output-format", "txt", "-q"])
+    assert res.exit_code == 0, res.stderr
+    assert not (out / "old.txt").exists()
+    assert (out / "0" / "points3D.txt").exists() and (out / "0" / "images.txt").exists()
+    assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name or ".old-" in p.name]
+
+
+@pytest.mark.parametrize("case", ["missing_folder", "empty_folder", "corrupt_image", "malformed_json", "names_none",
+                                  "degenerate_box", "box_outside", "no_boxes", "bad_camera_params"])
+def test_bad_input_exits_3_and_writes_nothing(case, example_copy, tmp_path):
+    images, boxes = example_copy / "images", example_copy / "boxes.json"
+    extra: list[str] = list(INTRINSICS)
+    data = json.loads(boxes.read_text())
+    first = sorted(data["images"])[0]
+    if case == "missing_folder":
+        images = tmp_path / "nope"
+    elif case == "empty_folder":
+        images = tmp_path / "empty"
+        images.mkdir()
+    elif case == "corrupt_image":
+        (images / first).write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    elif case == "malformed_json":
+        boxes.write_text('{"format": "prago-boxes/1", "images": {')
+    elif case == "names_none":
+        data["images"] = {f"other_{k}.png": v for k, v in data["images"].items()}
+        boxes.write_text(json.dumps(data))
+    elif case == "degenerate_box":
+        data["images"][first][0] = [100, 100, 50, 200, 1.0]
+        boxes.write_text(json.dumps(data))
+    elif case == "box_outside":
+        data["images"][first][0] = [100, 100, 900, 200, 1.0]
+        boxes.write_text(json.dumps(data))
+    elif case == "no_boxes":
+        data["images"] = {k: [] for k in data["images"]}
+        boxes.write_text(json.dumps(data))
+    elif case == "bad_camera_params":
+        extra = ["--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1"]
+    out = tmp_path / "out"
+    res = invoke(["run", images, boxes, "-o", out, *extra])
+    assert res.exit_code == EXIT_INPUT, (case, res.stderr)
+    _one_line_error(res)
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.tmp-")]
+
+
+def test_box_outside_is_accepted_with_clip_boxes(example_copy, tmp_path):
+    boxes = example_copy / "boxes.json"
+    data = json.loads(boxes.read_text())
+    first = sorted(data["images"])[0]
+    data["images"][first][0] = [100, 100, 900, 200, 1.0]
+    boxes.write_text(json.dumps(data))
+    res = invoke(["run", example_copy / "images", boxes, "-o", tmp_path / "out", *INTRINSICS, "--clip-boxes", "-q"])
+    assert res.exit_code == 0, res.stderr
+
+
+def test_no_edge_exits_5_with_counts(tmp_path):
+    out = tmp_path / "out"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--min-box-matches", "1000"])
+    assert res.exit_code == EXIT_NO_RECONSTRUCTION
+    line = _one_line_error(res)
+    assert "no edge" in line and "28 pairs" in line
+    assert not out.exists()
+
+
+def test_images_missing_from_boxes_are_left_out_with_a_warning(example_copy, tmp_path):
+    boxes = example_copy / "boxes.json"
+    data = json.loads(boxes.read_text())
+    dropped = sorted(data["images"])[-1]
+    del data["images"][dropped]
+    boxes.write_text(json.dumps(data))
+    res = invoke(["run", example_copy / "images", boxes, "-o", tmp_path / "out", *INTRINSICS, "--json"])
+    assert res.exit_code == 0, res.stderr
+    assert "warning" in res.stderr and dropped in res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["images"][dropped]["model"] is None
+    assert summary["left_out"][dropped] == "not in the boxes file"
+
+
+def test_usage_error_exits_2(tmp_path):
+    res = CliRunner().invoke(main, ["run", str(EXAMPLE / "images")])
+    assert res.exit_code == 2
+
+
+def _two_far_pairs(tmp_path: Path) -> tuple[Path, list[str]]:
+    names = sorted(json.loads((EXAMPLE / "boxes.json").read_text())["images"])
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in (0, 1, 6, 7):  # two pairs of frames that SIFT finds no verified pair between
+        shutil.copy(EXAMPLE / "images" / names[k], images / names[k])
+    return images, names
+
+
+def test_disconnected_view_graph_gives_one_model_per_component(tmp_path):
+    images, names = _two_far_pairs(tmp_path)
+    out = tmp_path / "sparse"
+    res = invoke(["run", images, EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--attach-min-inliers", "0",
+                  "--features", "sift", "--json", "-q"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["num_models"] == 2
+    assert sorted(p.name for p in out.iterdir()) == ["0", "1", "prago_run.json"]
+    for k, expected in enumerate(([names[0], names[1]], [names[6], names[7]])):
+        rec = pycolmap.Reconstruction(str(out / str(k)))
+        assert sorted(img.name for img in rec.images.values()) == expected
+        assert rec.num_points3D() > 0
+
+
+def test_roughly_attached_images_are_warned_about(tmp_path):
+    """SIFT alone joins the two far pairs only through pairs with a handful of inliers: the run says so."""
+    images, names = _two_far_pairs(tmp_path)
+    res = invoke(["run", images, EXAMPLE / "boxes.json", "-o", tmp_path / "sparse", *INTRINSICS, "--features", "sift", "--json"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    rough = summary["models"][0]["stats"]["roughly_registered_images"]
+    assert summary["num_models"] == 1 and len(rough) == 2
+    warned = [w for w in summary["warnings"] if w.startswith("model 0: 2 of 4 images")]
+    assert len(warned) == 1 and "poses are rough" in warned[0] and "warning: model 0: 2 of 4 images" in res.stderr
+
+
+def test_auto_features_join_what_sift_leaves_apart(tmp_path):
+    """The default ``--features auto``: affine-simulated SIFT on the pairs between the two parts finds
+    the verified pairs that join them, and the one model is right (against the ground truth)."""
+    images, _ = _two_far_pairs(tmp_path)
+    out = tmp_path / "sparse"
+    res = invoke(["run", images, EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--attach-min-inliers", "0", "--json"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)  # the log goes to stderr
+    assert "affine-simulated SIFT on the 4 pairs between the parts" in res.stderr
+    assert not any("poses are rough" in w for w in summary["warnings"])  # verified pairs join the parts
+    assert summary["num_models"] == 1 and summary["num_registered"] == 4
+    assert summary["stats"]["affine_pass"]["pairs"] == 4 and summary["stats"]["affine_pass"]["pairs_improved"] >= 1
+    res = invoke(["eval", "--gt", EXAMPLE / "gt", out, "--json"])
+    ev = json.loads(res.stdout)
+    assert ev["rot_mean_deg"] < 5.0, ev["rot_mean_deg"]
+
+
+def test_database_and_bundle_adjust(tmp_path):
+    out, db = tmp_path / "sparse", tmp_path / "database.db"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--database", db, "--bundle-adjust", "--json", "-q"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    stats = summary["models"][0]["stats"]
+    assert stats["ba_mean_reprojection_error_after_px"] < stats["ba_mean_reprojection_error_before_px"]
+    assert stats["ba_refined_intrinsics"] is False  # the intrinsics were given
+    database = pycolmap.Database.open(str(db))
+    assert database.num_images() == 8 and database.num_keypoints() > 1000
+    rec = pycolmap.Reconstruction(str(out / "0"))
+    names = {img.name for img in rec.images.values()}
+    assert {database.read_image(i).name for i in rec.reg_image_ids()} == names  # same ids and names
+    ev = json.loads(invoke(["eval", "--gt", EXAMPLE / "gt", out, "--json"]).stdout)
+    assert ev["rot_mean_deg"] < 1.0 and ev["n_registered"] == 8
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", tmp_path / "other", *INTRINSICS, "--database", db])
+    assert res.exit_code == EXIT_OUTPUT_EXISTS  # an existing database is kept too
+
+
+@pytest.mark.parametrize("case", ["corrupt", "missing"])
+def test_bad_weights_exit_6_and_write_nothing(case, tmp_path, damaged_weights):
+    """Weights are loaded in the background behind feature extraction; a bad file still fails cleanly."""
+    weights, entry = damaged_weights(case, "refine")
+    out = tmp_path / "out"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--weights", weights])
+    assert res.exit_code == 6
+    line = _one_line_error(res)
+    assert entry in line and ("checksum" in line if case == "corrupt" else "missing" in line)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("preset, numpy_first, want", [(None, False, "1"), ("3", False, "3"), (None, True, None)])
+def test_single_thread_blas_only_before_numpy_and_never_over_the_users_setting(preset, numpy_first, want):
+    import os
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if preset is not None:
+        env["OPENBLAS_NUM_THREADS"] = preset
+    code = ("import numpy\n" if numpy_first else "") + (
+        "import os\nfrom prago_cli.cli import single_thread_blas\nsingle_thread_blas()\n"
+        "print(os.environ.get('OPENBLAS_NUM_THREADS'))\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert out == str(want)
