@@ -1,4 +1,4 @@
-"""``prago train`` and ``prago bench``: click commands (registered lazily on the main group by :mod:`prago_cli.cli.main`)."""
+"""``prago train`` and ``prago bench``: click commands (registered lazily on the main group by :mod:`prago_cli.cli.app`)."""
 
 from __future__ import annotations
 

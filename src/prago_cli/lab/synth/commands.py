@@ -1,6 +1,6 @@
 """``prago synth``: generate synthetic view graphs and describe graph files.
 
-Registered lazily by :mod:`prago_cli.cli.main`; conventions as there (:mod:`prago_cli.cli._common`): library errors
+Registered lazily by :mod:`prago_cli.cli.app`; conventions as there (:mod:`prago_cli.cli._common`): library errors
 become one line on stderr and their exit code (:mod:`prago_cli.errors`), ``--json`` writes a summary to
 stdout, progress is a rich bar on stderr only when stderr is a terminal.
 """
