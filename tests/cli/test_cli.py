@@ -196,8 +196,18 @@ def test_box_outside_is_accepted_with_clip_boxes(example_copy, tmp_path):
     first = sorted(data["images"])[0]
     data["images"][first][0] = [100, 100, 900, 200, 1.0]
     boxes.write_text(json.dumps(data))
-    res = invoke(["run", example_copy / "images", boxes, "-o", tmp_path / "out", *INTRINSICS, "--clip-boxes", "-q"])
+    res = invoke(["run", example_copy / "images", boxes, "-o", tmp_path / "out", *INTRINSICS, "--clip-boxes", "--json"])
     assert res.exit_code == 0, res.stderr
+    assert "clipped 1 boxes" in res.stderr
+    assert any("clipped 1 boxes" in w for w in json.loads(res.stdout)["warnings"])
+    # the box the run used is the one clipped to the 640 x 480 image
+    from prago_cli.io.boxes import BoxesConfig, load_boxes
+    from prago_cli.io.images import list_images
+
+    images = list_images(example_copy / "images")
+    by_index, _ = load_boxes(boxes, images, BoxesConfig(clip=True))
+    k = [im.name for im in images].index(first)
+    np.testing.assert_allclose(by_index[k].xyxy[0], [100, 100, 640, 200])
 
 
 def test_no_edge_exits_5_with_counts(tmp_path):
@@ -325,3 +335,66 @@ def test_single_thread_blas_only_before_numpy_and_never_over_the_users_setting(p
         "print(os.environ.get('OPENBLAS_NUM_THREADS'))\n")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.strip()
     assert out == str(want)
+
+
+def test_config_of_a_run_reproduces_it_byte_for_byte(example_run, tmp_path):
+    out, _ = example_run
+    again = tmp_path / "again"
+    # no intrinsics on this command line: they come from the recorded configuration
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", again, "--config", out / "prago_run.json", "-q"])
+    assert res.exit_code == 0, res.stderr
+    for name in ("cameras.bin", "images.bin", "points3D.bin"):
+        assert (again / "0" / name).read_bytes() == (out / "0" / name).read_bytes(), name
+    first, second = (json.loads((d / "prago_run.json").read_text())["config"] for d in (out, again))
+    assert first == second
+
+
+def test_set_and_options_override_the_config_file(example_run, tmp_path):
+    out, _ = example_run
+    again = tmp_path / "again"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", again, "--config", out / "prago_run.json",
+                  "--seed", "3", "--set", "two_view.threshold_px=1.5", "--set", "rotation.method=irls", "--no-refine", "-q"])
+    assert res.exit_code == 0, res.stderr
+    cfg = json.loads((again / "prago_run.json").read_text())["config"]
+    assert cfg["seed"] == 3 and cfg["two_view"]["threshold_px"] == 1.5 and cfg["rotation"]["method"] == "irls"
+    assert cfg["networks"]["refine"] == "off"
+    assert cfg["cameras"]["camera_params"] == [535.4, 539.2, 320.1, 247.6]  # kept from the file
+
+
+@pytest.mark.parametrize("item, words", [("two_view.nope=1", "unknown two_view option 'nope'"), ("nope.x=1", "unknown config section 'nope'"),
+                                         ("two_view.method=ransac", "not one of magsac, accurate, msac"),
+                                         ("seed=abc", "not an integer"), ("two_view.threshold_px", "expected STAGE.KEY=VALUE")])
+def test_bad_set_exits_2_with_one_line_before_any_work(item, words, tmp_path):
+    out = tmp_path / "out"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--set", item])
+    assert res.exit_code == 2
+    assert words in _one_line_error(res)
+    assert not out.exists()
+
+
+def test_bad_config_file_exits_3_naming_it(tmp_path):
+    bad = tmp_path / "cfg.json"
+    bad.write_text(json.dumps({"format": "prago-run/1", "config": {"two_view": {"threshold": 1}}}))
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", tmp_path / "out", "--config", bad])
+    assert res.exit_code == EXIT_INPUT
+    line = _one_line_error(res)
+    assert str(bad) in line and "unknown two_view option 'threshold'" in line
+
+
+@pytest.mark.skipif(shutil.which("colmap") is None, reason="colmap binary not installed")
+def test_colmap_model_analyzer_reports_the_reprojection_error_prago_prints(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # a short output path keeps the printed table on one line per row
+    out = Path("sparse")
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS])
+    assert res.exit_code == 0, res.stderr
+    row = next(line for line in res.stderr.splitlines() if f"{out}/0" in line and "│" in line)
+    printed = float(row.split("│")[-1])
+    proc = subprocess.run(["colmap", "model_analyzer", "--path", str(out / "0")], capture_output=True, text=True,
+                          env={**__import__("os").environ, "QT_QPA_PLATFORM": "offscreen"}, timeout=120)
+    text = proc.stdout + proc.stderr
+    line = next(l for l in text.splitlines() if "Mean reprojection error" in l)
+    analyzed = float(line.split(":")[-1].strip().removesuffix("px"))
+    recorded = json.loads((out / "prago_run.json").read_text())["models"][0]["mean_reprojection_error_px"]
+    assert analyzed > 0.1  # every point carries its error (COLMAP reads -1 as none and reports 0)
+    assert abs(analyzed - recorded) < 1e-5
+    assert f"{analyzed:.2f}" == f"{printed:.2f}"

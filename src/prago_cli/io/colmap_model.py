@@ -6,7 +6,7 @@ temporary sibling folder that replaces ``OUT`` only once complete, so an interru
 leaves no half-written output and an existing output is untouched unless ``overwrite`` is set.
 
 Every image of a model carries all its keypoints as ``points2D`` (prago pixels, which are COLMAP's);
-those in a track reference their ``point3D``. Cameras are written one per image, with the model and
+those in a track reference their ``point3D``, and each point carries its mean reprojection error. Cameras are written one per image, with the model and
 parameters prago used.
 """
 
@@ -45,6 +45,9 @@ def model_to_reconstruction(
     for xyz, rgb, track in zip(model.points_xyz, model.points_rgb, model.tracks):
         elements = [pycolmap.TrackElement(int(img) + 1, int(kp)) for img, kp in track]
         rec.add_point3D(np.asarray(xyz, dtype=np.float64), pycolmap.Track(elements), np.asarray(rgb, dtype=np.uint8))
+    # each point's ERROR (points3D.txt/.bin): its mean reprojection error over its track, computed by COLMAP
+    # itself (what ``colmap model_analyzer`` averages; equal to prago's own to 1e-12); left at -1 otherwise
+    rec.update_point_3d_errors()
     return rec
 
 
