@@ -236,6 +236,10 @@ def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, n
     ``src``, ``dst``: (n, 3) corresponding points. The reflection correction keeps ``R`` proper, so a
     mirrored point set is not fitted exactly. Raises ``ValueError`` if the shapes differ or ``src`` has
     no spread (the scale is then undefined).
+
+    Kept by hand rather than ``pycolmap.estimate_sim3d`` (``bench/bench_vs_pycolmap.py``, rows "Sim(3)
+    alignment"): the two agree to 3e-14 on random point sets, but pycolmap 4.2.1 returns no transform for
+    exactly coplanar sets (a planar camera path, the evaluation tests' constructed case), which this fits.
     """
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
@@ -395,14 +399,28 @@ def evaluate(
     rot_err[reg] = np.degrees(angle_between(Rp[reg] @ G, Rg[reg]))
 
     # Position: Sim(3) of the camera centres.
+    pos_err, gt_extent, (s, R_a, t_a, method) = _position_errors(cp, cg, reg, G)
+
+    # Relative metrics over all pairs.
+    rel_rot, rel_trans = _relative_errors(Rp, tp, Rg, tg, reg, cfg.fold_translation)
+
+    return _report(names, pred, gt, reg, rot_err, pos_err, gt_extent, rel_rot, rel_trans, (s, R_a, t_a, method), G, cfg)
+
+
+def _position_errors(cp: np.ndarray, cg: np.ndarray, reg: np.ndarray, G: np.ndarray):
+    """Per-image camera-centre errors after a Sim(3) of the registered centres onto the ground truth (the
+    rotation-only fit :func:`_scale_translation_fit` under 3 images or with collinear centres); unregistered
+    images get the ground truth's extent. Returns (errors, extent, (s, R, t, method))."""
+    n = len(cg)
     gt_extent = 0.0
     if n > 1:
         from scipy.spatial.distance import pdist
 
         gt_extent = float(pdist(cg).max())
-    if len(reg_idx) == 0:
+    k = int(reg.sum())
+    if k == 0:
         s, R_a, t_a, method = 1.0, np.eye(3), np.zeros(3), "none"
-    elif len(reg_idx) >= 3 and _point_rank(cp[reg]) >= 2 and _point_rank(cg[reg]) >= 2:
+    elif k >= 3 and _point_rank(cp[reg]) >= 2 and _point_rank(cg[reg]) >= 2:
         s, R_a, t_a = umeyama_sim3(cp[reg], cg[reg])
         method = "umeyama"
     else:
@@ -411,11 +429,14 @@ def evaluate(
         method = "rotation_fallback"
     pos_err = np.full(n, gt_extent)
     pos_err[reg] = np.linalg.norm(s * cp[reg] @ R_a.T + t_a - cg[reg], axis=-1)
+    return pos_err, gt_extent, (s, R_a, t_a, method)
 
-    # Relative metrics over all pairs.
-    rel_rot, rel_trans = _relative_errors(Rp, tp, Rg, tg, reg, cfg.fold_translation)
+
+def _report(names, pred, gt, reg, rot_err, pos_err, gt_extent, rel_rot, rel_trans, sim3, G, cfg: EvalConfig) -> dict:
+    """The JSON-ready result of :func:`evaluate`."""
+    s, R_a, t_a, method = sim3
+    n = len(names)
     rel_max = np.maximum(rel_rot, rel_trans)
-
     return {
         "n_images": n,
         "n_registered": int(reg.sum()),

@@ -41,6 +41,15 @@ class RotationEdges(StrChoice):
     GRAPH = "graph"  # view-graph edges only
 
 
+# Each L1 step solves least absolute deviations by this many reweighted least-squares solves, with residuals
+# floored at L1_RESIDUAL_FLOOR_RAD (about 0.006 degrees) so that an edge already fitted does not get an infinite weight.
+L1_INNER_ITERS = 20
+L1_RESIDUAL_FLOOR_RAD = 1e-4
+# GLOMAP's averager reads only the rotations of its pose graph; the reconstruction it writes into needs a
+# camera, and any one does (its intrinsics are never used): a 640 x 480 SIMPLE_PINHOLE with a 500 px focal
+GLOMAP_PLACEHOLDER_CAMERA = ("SIMPLE_PINHOLE", 500.0, 640, 480)
+
+
 @dataclass(frozen=True)
 class RotationAveragingConfig:
     method: RotationMethod = RotationMethod.AUTO  # auto: prago whenever the weights load, else irls | prago | irls | glomap
@@ -130,9 +139,9 @@ def irls_rotation_averaging(
     for _ in range(cfg.l1_iters):
         omega = residuals(R, edges, rel)
         delta = np.zeros((n, 3))
-        for _ in range(20):
+        for _ in range(L1_INNER_ITERS):
             r = np.linalg.norm(omega - (delta[edges[:, 1]] - delta[edges[:, 0]]), axis=1)
-            delta = _laplacian_solve(n, edges, w_edge / np.maximum(r, 1e-4), omega, ref)
+            delta = _laplacian_solve(n, edges, w_edge / np.maximum(r, L1_RESIDUAL_FLOOR_RAD), omega, ref)
         R = R @ so3_exp(delta)
         if np.abs(delta).max() < cfg.tol_rad:
             break
@@ -157,7 +166,8 @@ def glomap_rotation_averaging(
     from prago_cli.io.conventions import rigid_from_pycolmap
 
     rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", 500.0, 640, 480)
+    model, focal, width, height = GLOMAP_PLACEHOLDER_CAMERA
+    cam = pycolmap.Camera.create_from_model_name(1, model, focal, width, height)
     rec.add_camera_with_trivial_rig(cam)
     for k in range(n):
         rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{k}", camera_id=1, image_id=k + 1), pycolmap.Rigid3d())

@@ -24,6 +24,12 @@ import numpy as np
 from prago_cli.types import CameraSpec, ImageFeatures, PairGeometry
 
 
+# LUD start: the squared residual is smoothed by this before the inverse square root of its weight
+LUD_SMOOTHING = 1e-6
+# BATA's centre solve: a ridge of this times the mean diagonal keeps a graph with a loose camera solvable
+BATA_RIDGE = 1e-9
+
+
 @dataclass(frozen=True)
 class BataConfig:
     init_iters: int = 10  # LUD initialisation reweighting steps
@@ -78,7 +84,7 @@ def _lud_init(n: int, edges: np.ndarray, v: np.ndarray, iters: int) -> np.ndarra
         K = np.block([[2 * H, C.T], [C, np.zeros((4, 4))]])
         x = np.linalg.lstsq(K, np.r_[np.zeros(nv), d], rcond=None)[0][:nv]
         r = np.linalg.norm((M @ x).reshape(E, 3), axis=1)
-        w = 1.0 / np.sqrt(r**2 + 1e-6)
+        w = 1.0 / np.sqrt(r**2 + LUD_SMOOTHING)
     return x[: 3 * n].reshape(n, 3)
 
 
@@ -143,7 +149,7 @@ def average_translations(
             # residual_e = d_e (c_i - c_j) - v_e: the normal equations are a Laplacian with weights
             # w_e d_e^2, the same for each axis, and right-hand sides B^T (w_e d_e v_e)
             Lr = Bk.T @ ((w * d * d)[:, None] * Bk)
-            Lr += 1e-9 * max(float(np.trace(Lr)) / (n - 1), 1e-12) * eye
+            Lr += BATA_RIDGE * max(float(np.trace(Lr)) / (n - 1), 1e-12) * eye
             rhs = Bk.T @ ((w * d)[:, None] * v)
             c = np.zeros((n, 3))
             try:
@@ -222,46 +228,90 @@ def refine_positions_with_points(
     sel = [tracks[k] for k in order[: cfg.max_tracks] if len(tracks[k]) >= cfg.min_track_length]
     if n < 3 or len(sel) < 3:
         return None
-    obs_pt = np.concatenate([np.full(len(t), p) for p, t in enumerate(sel)])
-    obs_cam = np.concatenate([t[:, 0] for t in sel]).astype(np.int64)
-    obs_kp = np.concatenate([t[:, 1] for t in sel]).astype(np.int64)
-    u = np.stack([bearings[c][k] for c, k in zip(obs_cam, obs_kp)])
-    obs_dir = np.einsum("oba,ob->oa", rotations[obs_cam], u)  # world bearings
-    P, O = len(sel), len(obs_pt)
-    cam_edges = np.asarray(cam_edges, dtype=np.int64).reshape(-1, 2)
-    cam_dirs = np.asarray(cam_dirs, dtype=np.float64).reshape(-1, 3)
-    ref = int(np.argmax(np.bincount(obs_cam, minlength=n)))
-    free = np.arange(n) != ref
+    prob = _PositioningProblem(rotations, sel, bearings, cam_edges, cam_dirs, cfg)
+    c = np.asarray(centres, dtype=np.float64).copy()
+    X = prob.triangulate(c)
+    cost = prob.cost(c, X)
+    lam = LM_INITIAL_DAMPING
+    for _ in range(cfg.max_iters):
+        H = prob.normal_equations(c, X)
+        for _attempt in range(LM_MAX_RETRIES):
+            dc, dX = prob.solve(H, lam)
+            c_new, X_new = c + dc, X + dX
+            new_cost = prob.cost(c_new, X_new)
+            if new_cost < cost:
+                converged = (cost - new_cost) <= cfg.tol * max(cost, 1e-300)
+                c, X, cost = c_new, X_new, new_cost
+                lam = max(lam / LM_DAMPING_DOWN, LM_MIN_DAMPING)
+                break
+            lam *= LM_DAMPING_UP
+        else:
+            break
+        if converged:
+            break
+    if not np.all(np.isfinite(c)):
+        return None
+    c = c - c.mean(0)
+    return c / max(float(np.linalg.norm(c, axis=1).mean()), 1e-12)
 
-    def triangulate(c: np.ndarray) -> np.ndarray:
-        # least-squares intersection of the observation rays: sum (I - d d^T)(X - c) = 0
-        A = np.eye(3)[None] - obs_dir[:, :, None] * obs_dir[:, None, :]
-        Ap = np.zeros((P, 3, 3))
-        bp = np.zeros((P, 3))
-        np.add.at(Ap, obs_pt, A)
-        np.add.at(bp, obs_pt, np.einsum("oij,oj->oi", A, c[obs_cam]))
+
+# Levenberg-Marquardt of :func:`refine_positions_with_points`: the start, the step down after an accepted step,
+# the step up after a rejected one, its floor, and the rejected steps tried before giving up
+LM_INITIAL_DAMPING = 1e-3
+LM_DAMPING_DOWN = 3.0
+LM_DAMPING_UP = 5.0
+LM_MIN_DAMPING = 1e-9
+LM_MAX_RETRIES = 10
+
+
+class _PositioningProblem:
+    """The least-squares problem of :func:`refine_positions_with_points`: observations, costs, the normal
+    equations and one damped step with the points eliminated (Schur complement)."""
+
+    def __init__(self, rotations, sel, bearings, cam_edges, cam_dirs, cfg: PointPositioningConfig):
+        self.cfg = cfg
+        self.n = len(rotations)
+        self.obs_pt = np.concatenate([np.full(len(t), p) for p, t in enumerate(sel)])
+        self.obs_cam = np.concatenate([t[:, 0] for t in sel]).astype(np.int64)
+        obs_kp = np.concatenate([t[:, 1] for t in sel]).astype(np.int64)
+        u = np.stack([bearings[c][k] for c, k in zip(self.obs_cam, obs_kp)])
+        self.obs_dir = np.einsum("oba,ob->oa", rotations[self.obs_cam], u)  # world bearings
+        self.P = len(sel)
+        self.cam_edges = np.asarray(cam_edges, dtype=np.int64).reshape(-1, 2)
+        self.cam_dirs = np.asarray(cam_dirs, dtype=np.float64).reshape(-1, 3)
+        ref = int(np.argmax(np.bincount(self.obs_cam, minlength=self.n)))
+        self.free = np.arange(self.n) != ref
+        # pairs of observations of one point, for the Schur complement's camera-camera blocks
+        starts = np.r_[0, np.cumsum([len(t) for t in sel])]
+        pa, pb = [], []
+        for p in range(self.P):
+            idx = np.arange(starts[p], starts[p + 1])
+            pa.append(np.repeat(idx, len(idx)))
+            pb.append(np.tile(idx, len(idx)))
+        self.pa, self.pb = np.concatenate(pa), np.concatenate(pb)
+
+    def triangulate(self, c: np.ndarray) -> np.ndarray:
+        """Least-squares intersection of the observation rays: ``sum (I - d d^T)(X - c) = 0``."""
+        A = np.eye(3)[None] - self.obs_dir[:, :, None] * self.obs_dir[:, None, :]
+        Ap = np.zeros((self.P, 3, 3))
+        bp = np.zeros((self.P, 3))
+        np.add.at(Ap, self.obs_pt, A)
+        np.add.at(bp, self.obs_pt, np.einsum("oij,oj->oi", A, c[self.obs_cam]))
         return np.linalg.solve(Ap + 1e-12 * np.eye(3)[None], bp[:, :, None])[:, :, 0]
 
-    def total_cost(c: np.ndarray, X: np.ndarray) -> float:
-        cost = _bearing_terms(X[obs_pt] - c[obs_cam], obs_dir, cfg.robust_threshold)[3].sum()
-        if len(cam_edges):
-            cost += cfg.camera_edge_weight * _bearing_terms(c[cam_edges[:, 0]] - c[cam_edges[:, 1]], cam_dirs, cfg.robust_threshold)[3].sum()
+    def cost(self, c: np.ndarray, X: np.ndarray) -> float:
+        cfg = self.cfg
+        cost = _bearing_terms(X[self.obs_pt] - c[self.obs_cam], self.obs_dir, cfg.robust_threshold)[3].sum()
+        if len(self.cam_edges):
+            e = self.cam_edges
+            cost += cfg.camera_edge_weight * _bearing_terms(c[e[:, 0]] - c[e[:, 1]], self.cam_dirs, cfg.robust_threshold)[3].sum()
         return float(cost)
 
-    c = np.asarray(centres, dtype=np.float64).copy()
-    X = triangulate(c)
-    cost = total_cost(c, X)
-    lam = 1e-3
-    # pairs of observations of one point, for the Schur complement's camera-camera blocks
-    starts = np.r_[0, np.cumsum([len(t) for t in sel])]
-    pa, pb = [], []
-    for p in range(P):
-        idx = np.arange(starts[p], starts[p + 1])
-        pa.append(np.repeat(idx, len(idx)))
-        pb.append(np.tile(idx, len(idx)))
-    pa, pb = np.concatenate(pa), np.concatenate(pb)
-    for _ in range(cfg.max_iters):
-        r, J, w, _ = _bearing_terms(X[obs_pt] - c[obs_cam], obs_dir, cfg.robust_threshold)
+    def normal_equations(self, c: np.ndarray, X: np.ndarray):
+        """``(JtJ per observation, Hpp, gp, Hcc, gc)`` at ``(c, X)``, the robust weights included."""
+        cfg, n, P = self.cfg, self.n, self.P
+        obs_pt, obs_cam = self.obs_pt, self.obs_cam
+        r, J, w, _ = _bearing_terms(X[obs_pt] - c[obs_cam], self.obs_dir, cfg.robust_threshold)
         JtJ = w[:, None, None] * (np.swapaxes(J, 1, 2) @ J)  # w J^T J, the same block for X and c
         Jtr = w[:, None] * (np.swapaxes(J, 1, 2) @ r[:, :, None])[:, :, 0]
         Hpp = np.zeros((P, 3, 3))
@@ -272,59 +322,49 @@ def refine_positions_with_points(
         np.add.at(Hcc, (obs_cam, obs_cam), JtJ)
         gc = np.zeros((n, 3))
         np.add.at(gc, obs_cam, -Jtr)  # d delta / d c = -I
-        if len(cam_edges):
-            re, Je, we, _ = _bearing_terms(c[cam_edges[:, 0]] - c[cam_edges[:, 1]], cam_dirs, cfg.robust_threshold)
+        if len(self.cam_edges):
+            re, Je, we, _ = _bearing_terms(c[self.cam_edges[:, 0]] - c[self.cam_edges[:, 1]], self.cam_dirs, cfg.robust_threshold)
             we = we * cfg.camera_edge_weight
             B = we[:, None, None] * np.einsum("eki,ekj->eij", Je, Je)
             ge = we[:, None] * np.einsum("eki,ek->ei", Je, re)
-            i, j = cam_edges[:, 0], cam_edges[:, 1]
+            i, j = self.cam_edges[:, 0], self.cam_edges[:, 1]
             np.add.at(Hcc, (i, i), B)
             np.add.at(Hcc, (j, j), B)
             np.add.at(Hcc, (i, j), -B)
             np.add.at(Hcc, (j, i), -B)
             np.add.at(gc, i, ge)
             np.add.at(gc, j, -ge)
-        for _attempt in range(10):
-            Hpp_d = Hpp + lam * (np.einsum("pii->pi", Hpp)[:, :, None] * np.eye(3)[None] + 1e-9 * np.eye(3)[None])
-            Hinv = np.linalg.inv(Hpp_d)
-            # Schur complement: S = Hcc - sum_p Hcp Hpp^-1 Hpc with Hpc = -JtJ per observation
-            JH = JtJ @ Hinv[obs_pt]  # (O, 3, 3) per observation: JtJ_o Hpp^-1
-            blocks = JH[pa] @ JtJ[pb]
-            S = Hcc.copy()
-            np.add.at(S, (obs_cam[pa], obs_cam[pb]), -blocks)
-            S = S.transpose(0, 2, 1, 3).reshape(3 * n, 3 * n)
-            S += lam * np.diag(np.diag(S)) + 1e-12 * np.eye(3 * n)
-            # reduced gradient: gc - sum_p Hcp Hpp^-1 gp, Hcp = -JtJ
-            HinvG = np.einsum("pij,pj->pi", Hinv, gp)
-            g_red = gc.copy()
-            np.add.at(g_red, obs_cam, np.einsum("oij,oj->oi", JtJ, HinvG[obs_pt]))
-            keep = np.repeat(free, 3)
-            dc = np.zeros(3 * n)
-            try:
-                dc[keep] = np.linalg.solve(S[np.ix_(keep, keep)], -g_red.reshape(-1)[keep])
-            except np.linalg.LinAlgError:
-                dc[keep] = np.linalg.lstsq(S[np.ix_(keep, keep)], -g_red.reshape(-1)[keep], rcond=None)[0]
-            dc = dc.reshape(n, 3)
-            # back-substitution: Hpp dX + Hpc dc = -gp, Hpc dc = -sum JtJ dc_i
-            rhs = -gp.copy()
-            np.add.at(rhs, obs_pt, np.einsum("oij,oj->oi", JtJ, dc[obs_cam]))
-            dX = np.einsum("pij,pj->pi", Hinv, rhs)
-            c_new, X_new = c + dc, X + dX
-            new_cost = total_cost(c_new, X_new)
-            if new_cost < cost:
-                converged = (cost - new_cost) <= cfg.tol * max(cost, 1e-300)
-                c, X, cost = c_new, X_new, new_cost
-                lam = max(lam / 3.0, 1e-9)
-                break
-            lam *= 5.0
-        else:
-            break
-        if converged:
-            break
-    if not np.all(np.isfinite(c)):
-        return None
-    c = c - c.mean(0)
-    return c / max(float(np.linalg.norm(c, axis=1).mean()), 1e-12)
+        return JtJ, Hpp, gp, Hcc, gc
+
+    def solve(self, H, lam: float) -> tuple[np.ndarray, np.ndarray]:
+        """One damped Gauss-Newton step ``(dc, dX)``: the points eliminated, the reference camera fixed."""
+        JtJ, Hpp, gp, Hcc, gc = H
+        n, obs_pt, obs_cam, pa, pb = self.n, self.obs_pt, self.obs_cam, self.pa, self.pb
+        Hpp_d = Hpp + lam * (np.einsum("pii->pi", Hpp)[:, :, None] * np.eye(3)[None] + 1e-9 * np.eye(3)[None])
+        Hinv = np.linalg.inv(Hpp_d)
+        # Schur complement: S = Hcc - sum_p Hcp Hpp^-1 Hpc with Hpc = -JtJ per observation
+        JH = JtJ @ Hinv[obs_pt]  # (O, 3, 3) per observation: JtJ_o Hpp^-1
+        blocks = JH[pa] @ JtJ[pb]
+        S = Hcc.copy()
+        np.add.at(S, (obs_cam[pa], obs_cam[pb]), -blocks)
+        S = S.transpose(0, 2, 1, 3).reshape(3 * n, 3 * n)
+        S += lam * np.diag(np.diag(S)) + 1e-12 * np.eye(3 * n)
+        # reduced gradient: gc - sum_p Hcp Hpp^-1 gp, Hcp = -JtJ
+        HinvG = np.einsum("pij,pj->pi", Hinv, gp)
+        g_red = gc.copy()
+        np.add.at(g_red, obs_cam, np.einsum("oij,oj->oi", JtJ, HinvG[obs_pt]))
+        keep = np.repeat(self.free, 3)
+        dc = np.zeros(3 * n)
+        try:
+            dc[keep] = np.linalg.solve(S[np.ix_(keep, keep)], -g_red.reshape(-1)[keep])
+        except np.linalg.LinAlgError:
+            dc[keep] = np.linalg.lstsq(S[np.ix_(keep, keep)], -g_red.reshape(-1)[keep], rcond=None)[0]
+        dc = dc.reshape(n, 3)
+        # back-substitution: Hpp dX + Hpc dc = -gp, Hpc dc = -sum JtJ dc_i
+        rhs = -gp.copy()
+        np.add.at(rhs, obs_pt, np.einsum("oij,oj->oi", JtJ, dc[obs_cam]))
+        dX = np.einsum("pij,pj->pi", Hinv, rhs)
+        return dc, dX
 
 
 @dataclass
