@@ -112,26 +112,18 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> quaternions ``[w, x, y, z]`` with ``w >= 0`` (numerically stable)."""
+    """Rotation matrices (..., 3, 3) -> quaternions ``[w, x, y, z]`` with ``w >= 0``.
+
+    scipy's ``Rotation.from_matrix`` (Shepperd's method, vectorised; ``bench/bench_vs_pycolmap.py``, row
+    "quaternions": the same quaternions to 1e-15 as prago's former per-matrix loop, several times faster).
+    scipy writes ``[x, y, z, w]``: reordered here.
+    """
+    from scipy.spatial.transform import Rotation
+
     R = np.asarray(R, dtype=float)
     flat = R.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 4))
-    for k, M in enumerate(flat):
-        tr = np.trace(M)
-        if tr > 0:
-            s = 2.0 * np.sqrt(tr + 1.0)
-            q = [0.25 * s, (M[2, 1] - M[1, 2]) / s, (M[0, 2] - M[2, 0]) / s, (M[1, 0] - M[0, 1]) / s]
-        elif M[0, 0] > M[1, 1] and M[0, 0] > M[2, 2]:
-            s = 2.0 * np.sqrt(1.0 + M[0, 0] - M[1, 1] - M[2, 2])
-            q = [(M[2, 1] - M[1, 2]) / s, 0.25 * s, (M[0, 1] + M[1, 0]) / s, (M[0, 2] + M[2, 0]) / s]
-        elif M[1, 1] > M[2, 2]:
-            s = 2.0 * np.sqrt(1.0 + M[1, 1] - M[0, 0] - M[2, 2])
-            q = [(M[0, 2] - M[2, 0]) / s, (M[0, 1] + M[1, 0]) / s, 0.25 * s, (M[1, 2] + M[2, 1]) / s]
-        else:
-            s = 2.0 * np.sqrt(1.0 + M[2, 2] - M[0, 0] - M[1, 1])
-            q = [(M[1, 0] - M[0, 1]) / s, (M[0, 2] + M[2, 0]) / s, (M[1, 2] + M[2, 1]) / s, 0.25 * s]
-        out[k] = q
-    out = canonical_quat(out / np.linalg.norm(out, axis=-1, keepdims=True))
+    q_xyzw = Rotation.from_matrix(flat).as_quat()
+    out = canonical_quat(q_xyzw[:, [3, 0, 1, 2]])
     return out.reshape(R.shape[:-2] + (4,))
 
 
