@@ -156,32 +156,22 @@ def _run_config(ctx: click.Context, options: dict[str, Any], config_path: Path |
 def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot=None, loader=None) -> dict:
     from rich.markup import escape
 
-    from prago_cli.io.colmap_model import model_to_reconstruction, write_models
-    from prago_cli.pipeline import run
-    from prago_cli.report import run_summary
+    from prago_cli.api import run
 
     out = console()
     with ProgressUI(not quiet and sys.stderr.isatty()) as progress:
-        result = run(images, boxes, cfg, progress=progress, preload=loader)
+        done = run(images, boxes, cfg, progress=progress, preload=loader)
     if not quiet:
-        for w in result.warnings:
+        for w in done.result.warnings:
             out.print(f"[yellow]warning:[/] {escape(w)}", soft_wrap=True)
-    recs = [model_to_reconstruction(m, result.images, result.cameras, result.features) for m in result.models]
-    paths = [Path(output) / str(k) for k in range(len(recs))]
-    summary = run_summary(result, paths)
-    if database is not None:
-        from prago_cli.io.colmap_db import write_database
-
-        write_database(database, result, overwrite=overwrite)
-        summary["database"] = str(database)
-    write_models(output, recs, summary, output_format=output_format, overwrite=overwrite)
+    done.write(output, output_format=output_format, overwrite=overwrite, database=database)
     if plot is not None:
         from prago_cli.plots import plot_run
 
-        plot_run(result, plot)
+        plot_run(done.result, plot)
     if not quiet:
-        _render_run(out, result, summary, output, verbose)
-    return summary
+        _render_run(out, done.result, done.summary, output, verbose)
+    return done.summary
 
 
 def _render_run(console, result, summary: dict, output: Path, verbose: int) -> None:

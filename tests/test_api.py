@@ -1,0 +1,68 @@
+"""The Python API: ``prago_cli.run`` on the shipped example, as the README shows it."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+import prago_cli
+from prago_cli.config import RunConfig
+from prago_cli.errors import InputError, OutputExistsError
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "tum_fr3_office"
+
+
+@pytest.fixture(scope="module")
+def output():
+    cfg = RunConfig(seed=0).replace(cameras={"camera_model": "PINHOLE", "camera_params": (535.4, 539.2, 320.1, 247.6)})
+    return prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", cfg)
+
+
+def test_run_returns_pycolmap_reconstructions(output):
+    rec = output.reconstructions[0]
+    assert isinstance(rec, pycolmap.Reconstruction)
+    assert rec.num_reg_images() == 8 and rec.num_points3D() == output.summary["models"][0]["num_points3D"] > 1000
+    names = sorted(image.name for image in rec.images.values())
+    assert names == sorted(output.summary["images"])
+    assert 0.2 < np.mean([p.error for p in rec.points3D.values()]) < 1.5
+
+
+def test_write_gives_what_the_command_line_writes(output, tmp_path):
+    from click.testing import CliRunner
+
+    from prago_cli.cli import main
+
+    paths = output.write(tmp_path / "api")
+    assert paths == [tmp_path / "api" / "0"]
+    res = CliRunner().invoke(main, ["run", str(EXAMPLE / "images"), str(EXAMPLE / "boxes.json"), "-o", str(tmp_path / "cli"),
+                                    "--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6", "-q"])
+    assert res.exit_code == 0, res.stderr
+    for name in ("cameras.bin", "images.bin", "points3D.bin"):
+        assert (tmp_path / "api" / "0" / name).read_bytes() == (tmp_path / "cli" / "0" / name).read_bytes(), name
+    with pytest.raises(OutputExistsError):
+        output.write(tmp_path / "api")
+    output.write(tmp_path / "api", output_format="txt", overwrite=True)
+    assert (tmp_path / "api" / "0" / "images.txt").is_file()
+
+
+def test_config_as_a_dict_and_errors_as_exceptions(tmp_path):
+    with pytest.raises(InputError) as err:
+        prago_cli.run(tmp_path / "missing", EXAMPLE / "boxes.json", {"seed": 1})
+    assert err.value.exit_code == 3 and str(tmp_path / "missing") in str(err.value)
+
+
+def test_the_readme_example_runs(tmp_path, monkeypatch, capsys):
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"```python\n(.*?)```", text, flags=re.S)
+    assert block, "the README shows a Python API example"
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "examples").symlink_to(ROOT / "examples")
+    exec(compile(block.group(1), "README.md", "exec"), {})
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].split()[0] == "8"  # registered images
+    assert (tmp_path / "sparse" / "0" / "images.bin").is_file() and (tmp_path / "sparse" / "prago_run.json").is_file()
