@@ -23,8 +23,37 @@ INTRINSICS = ["--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def _is_png(path: Path) -> bool:
-    return path.is_file() and path.stat().st_size > 10_000 and path.read_bytes()[:8] == PNG_SIGNATURE
+def _is_png(path: Path, min_size: tuple[int, int] = (400, 300)) -> bool:
+    """A real PNG of at least ``min_size`` pixels whose content is drawn: not one flat colour, with ink (dark
+    pixels) and colour (not only greys), spread over the picture rather than one corner."""
+    if not (path.is_file() and path.read_bytes()[:8] == PNG_SIGNATURE):
+        return False
+    from matplotlib.image import imread
+
+    img = imread(str(path))[..., :3]  # (H, W, 3) floats in [0, 1]
+    h, w = img.shape[:2]
+    if w < min_size[0] or h < min_size[1]:
+        return False
+    grey = img.mean(axis=2)
+    dark = grey < 0.5
+    coloured = (img.max(axis=2) - img.min(axis=2)) > 0.2
+    rows_with_ink = np.flatnonzero(dark.any(axis=1))
+    cols_with_ink = np.flatnonzero(dark.any(axis=0))
+    spread = len(rows_with_ink) and (rows_with_ink[-1] - rows_with_ink[0] > h / 2) and (cols_with_ink[-1] - cols_with_ink[0] > w / 2)
+    return bool(grey.std() > 0.02 and dark.mean() > 0.002 and coloured.mean() > 0.001 and spread)
+
+
+def test_the_picture_check_rejects_blank_and_tiny_pictures(tmp_path):
+    from matplotlib.figure import Figure
+
+    blank = tmp_path / "blank.png"
+    Figure(figsize=(8, 6), dpi=100).savefig(blank)
+    assert not _is_png(blank)
+    tiny = tmp_path / "tiny.png"
+    fig = Figure(figsize=(1, 1), dpi=50)
+    fig.add_subplot().plot([0, 1], [0, 1], color="red")
+    fig.savefig(tiny)
+    assert not _is_png(tiny)
 
 
 @pytest.fixture(scope="module")

@@ -57,9 +57,15 @@ def test_worker_runs_single_threaded_without_backend_scan(worker):
     assert gc.isenabled()  # the child turned its collector off for the import only: this process's is untouched
 
 
-def test_worker_reports_a_failed_call(worker):
+def test_worker_reports_a_failed_call_and_answers_the_next(worker):
+    rago = worker.result()["rago"]
     with pytest.raises(RuntimeError, match="network worker failed on 'rago'"):
-        run_module(worker.result()["rago"], np.zeros((3, 3), np.float32))
+        run_module(rago, np.zeros((3, 3), np.float32))
+    # the reply to the next call is the right one: the worker is alive and in step with its caller
+    got = run_module(rago, *_numpy(rago_inputs()))
+    want = run_module(load_modules(WEIGHTS)["rago"], *_numpy(rago_inputs()))
+    assert len(got) == len(want) and all(g.shape == w.shape and np.array_equal(g, w) for g, w in zip(got, want))
+    assert worker._proc.poll() is None and not worker.notes
 
 
 @pytest.mark.parametrize("case", ["corrupt", "missing"])
