@@ -12,6 +12,8 @@ code   exception               meaning
 4      OutputExistsError       the output path exists and ``--overwrite`` was not given
 5      NoReconstructionError   inputs were valid but the scene yields no model (counts say why)
 6      WeightsError            the network weights are missing, corrupt or incompatible
+130    (SIGINT, Ctrl-C)        interrupted: nothing written, an existing output kept
+143    (SIGTERM)               terminated: nothing written, an existing output kept
 =====  ======================  ==========================================================
 """
 
@@ -27,6 +29,8 @@ EXIT_INPUT = 3
 EXIT_OUTPUT_EXISTS = 4
 EXIT_NO_RECONSTRUCTION = 5
 EXIT_WEIGHTS = 6
+EXIT_SIGINT = 130  # 128 + SIGINT, as shells report it
+EXIT_SIGTERM = 143  # 128 + SIGTERM
 
 
 class PragoError(Exception):

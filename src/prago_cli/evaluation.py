@@ -90,6 +90,7 @@ import numpy as np
 
 from prago_cli.errors import InputError
 from prago_cli.geometry.rigid import Rigid3
+from prago_cli.io.untrusted import first_line, input_error, show_str
 from prago_cli.geometry.rotations import angle_between, geodesic_l1_mean
 
 __all__ = [
@@ -202,14 +203,14 @@ def load_poses(path: Path) -> dict[str, Rigid3]:
         raise InputError("not a COLMAP model (no cameras/images .txt or .bin files)", path=path)
     try:
         rec = pycolmap.Reconstruction(str(path))
-    except Exception as err:  # pycolmap raises ValueError/RuntimeError with a C++ message
-        raise InputError(f"cannot read COLMAP model: {err}", path=path) from err
+    except Exception as err:  # pycolmap raises ValueError/RuntimeError with a C++ message (several lines)
+        raise input_error(f"cannot read COLMAP model: {first_line(str(err)) or type(err).__name__}", path=path) from err
     poses: dict[str, Rigid3] = {}
     for image in rec.images.values():
         if not image.has_pose:
             continue
         if image.name in poses:
-            raise InputError(f"image name {image.name!r} appears twice in the model", path=path)
+            raise input_error(f"image name {show_str(image.name)} appears twice in the model", path=path)
         poses[image.name] = rigid_from_pycolmap(image.cam_from_world())
     return poses
 
@@ -377,10 +378,7 @@ def evaluate(
     names = list(dict.fromkeys(sorted(gt) if image_names is None else image_names))
     if not names:
         raise InputError("no images to evaluate")
-    missing = [n for n in names if n not in gt]
-    if missing:
-        shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
-        raise InputError(f"{len(missing)} evaluated image(s) have no ground-truth pose: {shown}")
+    _check_ground_truth_covers(gt, names, None)
     n = len(names)
     reg = np.array([name in pred for name in names], dtype=bool)
     reg_idx = np.flatnonzero(reg)
@@ -405,6 +403,19 @@ def evaluate(
     rel_rot, rel_trans = _relative_errors(Rp, tp, Rg, tg, reg, cfg.fold_translation)
 
     return _report(names, pred, gt, reg, rot_err, pos_err, gt_extent, rel_rot, rel_trans, (s, R_a, t_a, method), G, cfg)
+
+
+def _check_ground_truth_covers(gt: dict[str, Rigid3], names: list[str], gt_path: Path | None) -> None:
+    """InputError (naming the ground-truth model when known) if an evaluated image has no ground-truth pose."""
+    missing = [n for n in names if n not in gt]
+    if not missing:
+        return
+    shown = ", ".join(show_str(n) for n in missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+    where = "in this ground-truth model" if gt_path is not None else "(no entry in the ground truth)"
+    raise input_error(
+        f"{len(missing)} of the {len(names)} evaluated images have no ground-truth pose {where}: {shown}",
+        path=gt_path,
+    )
 
 
 def _position_errors(cp: np.ndarray, cg: np.ndarray, reg: np.ndarray, G: np.ndarray):
@@ -485,6 +496,11 @@ def evaluate_model_dir(
     """
     gt = load_poses(Path(gt_path))
     names = list(dict.fromkeys(sorted(gt) if image_names is None else image_names))
+    if not names:
+        if image_names is None:
+            raise InputError("the ground-truth model has no image with a pose", path=gt_path)
+        raise InputError("no images to evaluate (the list of evaluated images is empty)", path=pred_path)
+    _check_ground_truth_covers(gt, names, Path(gt_path))
     models: list[dict] = []
     registered_any: set[str] = set()
     for model_path in find_models(Path(pred_path)):

@@ -144,13 +144,20 @@ def test_list_images_no_images(tmp_path: Path) -> None:
     assert_one_line_error(err, str(tmp_path.resolve()), "no .jpg/.jpeg/.png images found (searched recursively)")
 
 
-@pytest.mark.parametrize("content", [b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff\xe0\x00", b"garbage, not an image"])
-def test_list_images_unreadable_image(tmp_path: Path, content: bytes) -> None:
+@pytest.mark.parametrize(
+    ("content", "reason"),
+    [
+        (b"\x89PNG\r\n\x1a\n", "truncated PNG (the file ends after 8 bytes, before its IEND chunk)"),
+        (b"\xff\xd8\xff\xe0\x00", "truncated JPEG (the file ends after 5 bytes, in its headers)"),
+        (b"garbage, not an image", "not a valid PNG/JPEG (corrupt or truncated?)"),
+    ],
+)
+def test_list_images_unreadable_image(tmp_path: Path, content: bytes, reason: str) -> None:
     write_png(tmp_path / "good.png", _noise(4, 4))
     (tmp_path / "bad.jpg").write_bytes(content)
     with pytest.raises(InputError) as err:
         list_images(tmp_path)
-    assert_one_line_error(err, "bad.jpg", "cannot read image: not a valid PNG/JPEG (corrupt or truncated?)")
+    assert_one_line_error(err, "bad.jpg", f"cannot read image: {reason}")
 
 
 def test_list_images_zero_byte_file(tmp_path: Path) -> None:

@@ -11,7 +11,7 @@ import traceback
 from pathlib import Path
 from typing import Any, NoReturn
 
-from prago_cli.errors import EXIT_INTERNAL, PragoError
+from prago_cli.errors import EXIT_INTERNAL, EXIT_SIGINT, EXIT_SIGTERM, PragoError
 
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
@@ -51,6 +51,68 @@ def fail(err: Exception, verbose: int = 0) -> NoReturn:
         traceback.print_exc()
     out.print(f"[bold red]internal error:[/] {escape(type(err).__name__ + ': ' + str(err))} (rerun with -v for the traceback)", soft_wrap=True)
     sys.exit(EXIT_INTERNAL)
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread like ``KeyboardInterrupt`` for SIGINT (see :func:`handle_signals`)."""
+
+
+def handle_signals() -> None:
+    """SIGTERM ends the command as Ctrl-C does: unwinding (temporary output removed, the networks' worker
+    stopped) to one line and exit code 143 (:func:`interrupted`)."""
+    import signal
+
+    def _terminate(signum, frame):
+        raise Terminated()
+
+    signal.signal(signal.SIGTERM, _terminate)
+
+
+def interrupted(err: BaseException) -> NoReturn:
+    """One line and exit code 130 (SIGINT) or 143 (SIGTERM) for a command stopped by a signal."""
+    name, code = ("SIGTERM", EXIT_SIGTERM) if isinstance(err, Terminated) else ("SIGINT", EXIT_SIGINT)
+    try:
+        console().print(f"[bold red]error:[/] interrupted ({name}): nothing was written", soft_wrap=True)
+    except Exception:  # noqa: BLE001 - stderr itself may be gone
+        pass
+    sys.exit(code)
+
+
+def defer_signals():
+    """SIGINT and SIGTERM wait (blocked) from now until :func:`release_signals`: the output is being committed,
+    and a run that replaced its output must report success. Returns the previous signal mask."""
+    import signal
+
+    if not hasattr(signal, "pthread_sigmask"):
+        return None
+    return signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
+def release_signals(previous) -> None:
+    """Undo :func:`defer_signals`; a SIGINT or SIGTERM that arrived meanwhile is dropped (the command finished
+    what it was asked to do, and says so)."""
+    import signal
+
+    if previous is None:
+        return
+    for _ in range(4):  # consume what is pending, at most once per signal and a little more
+        if signal.sigtimedwait({signal.SIGINT, signal.SIGTERM}, 0) is None:
+            break
+    signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def echo_stdout(text: str) -> None:
+    """Print machine output on stdout; a reader that closed the pipe (``| head``) does not turn a finished
+    command into a failure."""
+    import click
+
+    try:
+        click.echo(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # the reader is gone: drop what is left, and let the interpreter's final flush find nothing to write
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
 
 
 def silence_colmap(verbose: int) -> None:

@@ -18,7 +18,8 @@ from typing import Any
 import click
 
 from prago_cli import __version__
-from prago_cli.cli._common import CONTEXT_SETTINGS, ProgressUI, console, fail, require_plotting, silence_colmap, single_thread_blas
+from prago_cli.cli._common import (CONTEXT_SETTINGS, ProgressUI, Terminated, console, defer_signals, echo_stdout, fail, handle_signals,
+                                   interrupted, release_signals, require_plotting, silence_colmap, single_thread_blas)
 
 
 class _LazyGroup(click.Group):
@@ -81,13 +82,9 @@ def run_cmd(images: Path, boxes: Path, output: Path, database, output_format, co
             **options) -> None:
     """Reconstruct IMAGES (a folder) with the objectness boxes in BOXES (prago-boxes/1 or COCO JSON)."""
     loader = None
+    handle_signals()
     try:
-        from prago_cli.errors import OutputExistsError
-
-        if output.exists() and not overwrite:
-            raise OutputExistsError("output already exists (pass --overwrite to replace it)", path=output)
-        if database is not None and database.exists() and not overwrite:
-            raise OutputExistsError("database already exists (pass --overwrite to replace it)", path=database)
+        stale = _check_outputs(output, database, plot, overwrite)
         if config_path is None and not overrides:
             # the default path: the networks' worker process starts importing torch before the pipeline's
             # own imports, and overlaps them
@@ -98,14 +95,32 @@ def run_cmd(images: Path, boxes: Path, output: Path, database, output_format, co
         silence_colmap(verbose)
         if plot is not None:
             require_plotting(plot)
-        summary = _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot, loader)
-    except Exception as err:  # noqa: BLE001 - every failure gets one line and an exit code
-        fail(err, verbose)
-    finally:
+        summary = _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot, loader, stale)
+    except (KeyboardInterrupt, Terminated) as err:
         if loader is not None:
             loader.close()
+        interrupted(err)
+    except Exception as err:  # noqa: BLE001 - every failure gets one line and an exit code
+        if loader is not None:
+            loader.close()
+        fail(err, verbose)
+    if loader is not None:
+        loader.close()
     if as_json:
-        click.echo(json.dumps(summary, indent=1, default=str))
+        echo_stdout(json.dumps(summary, indent=1, default=str))
+
+
+def _check_outputs(output: Path, database: Path | None, plot: Path | None, overwrite: bool) -> list[str]:
+    """Every output location checked before any work (exists without --overwrite, wrong type, parent missing
+    or not writable); the temporary folders that killed runs left beside OUT removed. Returns warnings."""
+    from prago_cli.io.colmap_model import check_output_dir, check_output_file, remove_stale_temporaries
+
+    check_output_dir(output, overwrite)
+    if database is not None:
+        check_output_file(database, overwrite, "database")
+    if plot is not None:
+        check_output_file(plot, True, "plot")  # a picture is redrawn in place
+    return [f"removed {p}, left by a run that was killed" for p in remove_stale_temporaries(output)]
 
 
 def _start_loading(refine, rotation_averaging, weights_dir):
@@ -129,11 +144,13 @@ _OPTION_FIELDS = {
 def _run_config(ctx: click.Context, options: dict[str, Any], config_path: Path | None, overrides: tuple[str, ...]):
     """The run's configuration: the defaults, or ``--config``'s; then every option given on the command line
     (with ``--config``, only those the user typed override it); then ``--set``, in order."""
-    from prago_cli.config import RunConfig, apply_overrides, load_config
+    from prago_cli.config import ConfigError, RunConfig, apply_overrides, load_config
     from prago_cli.errors import InputError
     from prago_cli.io.cameras import parse_camera_params
 
     values = dict(options)
+    if values["camera_params"] is not None and not values["camera_params"].strip():
+        raise ConfigError("--camera-params is empty (give the parameters in COLMAP order, e.g. fx,fy,cx,cy)")
     values["camera_params"] = parse_camera_params(values["camera_params"]) if values["camera_params"] else None
     values["refine"] = "auto" if values["refine"] is None else ("on" if values["refine"] else "off")
     values["weights_dir"] = str(values["weights_dir"]) if values["weights_dir"] is not None else None
@@ -153,7 +170,7 @@ def _run_config(ctx: click.Context, options: dict[str, Any], config_path: Path |
     return apply_overrides(cfg, overrides)
 
 
-def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot=None, loader=None) -> dict:
+def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot=None, loader=None, stale=()) -> dict:
     from rich.markup import escape
 
     from prago_cli.api import run
@@ -161,16 +178,21 @@ def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose
     out = console()
     with ProgressUI(not quiet and sys.stderr.isatty()) as progress:
         done = run(images, boxes, cfg, progress=progress, preload=loader)
+    done.result.warnings[:0] = list(stale)
     if not quiet:
         for w in done.result.warnings:
             out.print(f"[yellow]warning:[/] {escape(w)}", soft_wrap=True)
-    done.write(output, output_format=output_format, overwrite=overwrite, database=database)
-    if plot is not None:
-        from prago_cli.plots import plot_run
+    deferred = defer_signals()  # the commit and what follows it: a run that replaced its output reports success
+    try:
+        done.write(output, output_format=output_format, overwrite=overwrite, database=database)
+        if plot is not None:
+            from prago_cli.plots import plot_run
 
-        plot_run(done.result, plot)
-    if not quiet:
-        _render_run(out, done.result, done.summary, output, verbose)
+            plot_run(done.result, plot)
+        if not quiet:
+            _render_run(out, done.result, done.summary, output, verbose)
+    finally:
+        release_signals(deferred)
     return done.summary
 
 

@@ -18,6 +18,15 @@ COCO boxes are ``[x, y, width, height]`` and become ``[x_min, y_min, x_max, y_ma
 becomes the label and ``instance_id`` (or ``track_id``) the instance. All boxes use prago's corner-origin
 pixels (see :mod:`prago_cli.io.conventions`), so no shift is applied. Box indices in messages are
 0-based positions in the image's list in the file.
+
+The reader is strict about the JSON itself: a key that appears twice in one object (``json`` would
+silently keep the last one) is an error, and so are nesting too deep to read and integers of more than
+4,300 digits. Coordinates and scores are numbers (``true`` is not one) that fit a float: an integer too
+large for a float is an error, and a coordinate that is NaN or infinite makes the box degenerate; a score
+must be finite. COCO ``category_id``, ``instance_id`` and ``track_id`` are integers or strings. Every
+problem is one :class:`~prago_cli.errors.InputError` line naming the file; the values it quotes are cut
+to their start and size (``image 'aaaa...' (52,428,800 characters)``), so no message runs past a few
+hundred characters.
 """
 
 from __future__ import annotations
@@ -34,6 +43,17 @@ from typing import Any
 import numpy as np
 
 from prago_cli.errors import InputError
+from prago_cli.io.untrusted import (
+    decode_utf8,
+    finite_float,
+    input_error,
+    is_number,
+    kind,
+    one_line,
+    parse_json,
+    show_str,
+    show_value,
+)
 from prago_cli.types import ImageBoxes, ImageInfo
 
 BOXES_FORMAT = "prago-boxes/1"
@@ -86,7 +106,7 @@ def load_boxes(
         for name, index in sorted(index_of.items(), key=lambda item: item[1]):
             result[index] = _fit_boxes(raw[name], images[index], cfg, clipped, dropped)
     except _FileError as err:
-        raise InputError(str(err), path=path) from None
+        raise input_error(str(err), path=path) from None
     empty = sorted(images[index].name for name, index in index_of.items() if not raw[name])
     if empty:
         warnings.append(f"{len(empty)} images have an empty list of boxes: {_preview(empty)}")
@@ -99,7 +119,7 @@ def load_boxes(
         warnings.append(
             f"dropped {len(dropped)} boxes that were degenerate after clipping: {_preview(dropped, quote=False)}"
         )
-    return result, warnings
+    return result, [one_line(warning, 600) for warning in warnings]
 
 
 def save_boxes(path: Path, names: list[str], boxes: list[ImageBoxes]) -> None:
@@ -145,14 +165,7 @@ def _read_json(path: Path) -> Any:
         data = path.read_bytes()
     except OSError as err:
         raise InputError(f"cannot read boxes file: {err.strerror or err}", path=path) from err
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as err:
-        raise InputError(f"boxes file is not UTF-8 text (invalid byte at offset {err.start})", path=path) from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as err:
-        raise InputError(f"malformed JSON at line {err.lineno}, column {err.colno}: {err.msg}", path=path) from None
+    return parse_json(decode_utf8(data, path, "boxes file"), path, "the boxes file")
 
 
 def _parse_document(document: Any, images: list[ImageInfo]) -> dict[str, list[_RawBox]]:
@@ -172,15 +185,16 @@ def _parse_document(document: Any, images: list[ImageInfo]) -> dict[str, list[_R
 
 def _parse_prago(document: dict) -> dict[str, list[_RawBox]]:
     if document["format"] != BOXES_FORMAT:
-        raise _FileError(f"unknown format {document['format']!r} (expected {BOXES_FORMAT!r})")
+        raise _FileError(f"unknown format {show_value(document['format'])} (expected {BOXES_FORMAT!r})")
     entries = document.get("images")
     if not isinstance(entries, dict):
         raise _FileError(f"'images' must be an object mapping image names to lists of boxes, got {_kind(entries)}")
     parsed = {}
     for name, boxes in entries.items():
+        shown = show_str(name)
         if not isinstance(boxes, list):
-            raise _FileError(f"image {name!r}: expected a list of boxes, got {_kind(boxes)}")
-        parsed[name] = [_parse_prago_box(box, f"image {name!r} box {k}") for k, box in enumerate(boxes)]
+            raise _FileError(f"image {shown}: expected a list of boxes, got {_kind(boxes)}")
+        parsed[name] = [_parse_prago_box(box, f"image {shown} box {k}") for k, box in enumerate(boxes)]
     return parsed
 
 
@@ -191,19 +205,19 @@ def _parse_prago_box(box: Any, where: str) -> _RawBox:
                 f"{where}: expected 4 or 5 numbers [x_min, y_min, x_max, y_max, score] or an object with "
                 f"'bbox', got {_short_json(box)}"
             )
-        return _make_box(box[:4], box[4] if len(box) == 5 else None, None, None, where)
+        return _make_box(_coordinates(box[:4], where), box[4] if len(box) == 5 else None, None, None, where)
     if not isinstance(box, dict):
         raise _FileError(f"{where}: expected a list of numbers or an object with 'bbox', got {_kind(box)}")
     unknown = sorted(set(box) - set(_BOX_OBJECT_KEYS))
     if unknown:
-        raise _FileError(f"{where}: unknown key {unknown[0]!r} (expected {', '.join(_BOX_OBJECT_KEYS)})")
+        raise _FileError(f"{where}: unknown key {show_str(unknown[0])} (expected {', '.join(_BOX_OBJECT_KEYS)})")
     bbox = box.get("bbox")
     if not (isinstance(bbox, list) and len(bbox) == 4 and all(_is_number(v) for v in bbox)):
         raise _FileError(f"{where}: 'bbox' must be 4 numbers [x_min, y_min, x_max, y_max], got {_short_json(bbox)}")
     label = box.get("label")
     if label is not None and not isinstance(label, str):
         raise _FileError(f"{where}: 'label' must be a string, got {_kind(label)}")
-    return _make_box(bbox, box.get("score"), label, _instance(box.get("instance"), where), where)
+    return _make_box(_coordinates(bbox, where), box.get("score"), label, _instance(box.get("instance"), where), where)
 
 
 def _parse_coco_dataset(document: dict) -> dict[str, list[_RawBox]]:
@@ -215,15 +229,20 @@ def _parse_coco_dataset(document: dict) -> dict[str, list[_RawBox]]:
         if not (isinstance(entry, dict) and isinstance(entry.get("file_name"), str) and _is_id(entry.get("id"))):
             raise _FileError(f"COCO 'images' entry {k} needs an 'id' and a 'file_name'")
         if entry["id"] in name_of:
-            raise _FileError(f"COCO 'images' entry {k} repeats image id {entry['id']!r}")
+            raise _FileError(f"COCO 'images' entry {k} repeats image id {show_value(entry['id'])}")
         name_of[entry["id"]] = entry["file_name"]
     parsed: dict[str, list[_RawBox]] = {name: [] for name in name_of.values()}
     for a, annotation in enumerate(annotations):
-        image_id = annotation.get("image_id") if isinstance(annotation, dict) else None
+        if not isinstance(annotation, dict):
+            raise _FileError(f"COCO annotation {a}: expected an object with 'image_id' and 'bbox', got {_kind(annotation)}")
+        image_id = annotation.get("image_id")
         if not _is_id(image_id) or image_id not in name_of:
-            raise _FileError(f"COCO annotation {a} refers to image_id {image_id!r}, which is not in 'images'")
+            raise _FileError(
+                f"COCO annotation {a} refers to image_id {show_value(image_id)}, which is not in 'images'"
+            )
         boxes = parsed[name_of[image_id]]
-        boxes.append(_parse_coco_box(annotation, f"image {name_of[image_id]!r} box {len(boxes)} (annotation {a})"))
+        where = f"image {show_str(name_of[image_id])} box {len(boxes)} (annotation {a})"
+        boxes.append(_parse_coco_box(annotation, where))
     return parsed
 
 
@@ -245,9 +264,10 @@ def _parse_coco_results(detections: list, images: list[ImageInfo]) -> dict[str, 
         elif isinstance(image_id, int) and not isinstance(image_id, bool):
             matches = names_by_stem.get(image_id, [])
             if not matches:
+                example = f"{image_id:012d}.jpg" if 0 <= image_id < 10**15 else "000000000042.jpg"
                 raise _FileError(
-                    f"COCO detection {d} has image_id {image_id}, which matches no image file stem "
-                    f"(integer ids are matched to names like {image_id:012d}.jpg)"
+                    f"COCO detection {d} has image_id {show_value(image_id)}, which matches no image file stem "
+                    f"(integer ids are matched to names like {example})"
                 )
             if len(matches) > 1:
                 raise _FileError(
@@ -259,7 +279,7 @@ def _parse_coco_results(detections: list, images: list[ImageInfo]) -> dict[str, 
                 f"COCO detection {d}: 'image_id' must be an image name or an integer, got {_kind(image_id)}"
             )
         boxes = parsed.setdefault(name, [])
-        boxes.append(_parse_coco_box(detection, f"image {name!r} box {len(boxes)} (detection {d})"))
+        boxes.append(_parse_coco_box(detection, f"image {show_str(name)} box {len(boxes)} (detection {d})"))
     return parsed
 
 
@@ -267,8 +287,10 @@ def _parse_coco_box(record: dict, where: str) -> _RawBox:
     bbox = record.get("bbox")
     if not (isinstance(bbox, list) and len(bbox) == 4 and all(_is_number(v) for v in bbox)):
         raise _FileError(f"{where}: 'bbox' must be 4 numbers [x, y, width, height], got {_short_json(bbox)}")
-    x, y, w, h = bbox
+    x, y, w, h = _coordinates(bbox, where)
     category = record.get("category_id")
+    if category is not None and not _is_id(category):
+        raise _FileError(f"{where}: 'category_id' must be an integer or a string, got {_short_json(category)}")
     instance = record.get("instance_id", record.get("track_id"))
     return _make_box(
         (x, y, x + w, y + h), record.get("score"), None if category is None else str(category),
@@ -276,11 +298,23 @@ def _parse_coco_box(record: dict, where: str) -> _RawBox:
     )
 
 
-def _make_box(coords: Iterable[float], score: Any, label: str | None, instance: str | None, where: str) -> _RawBox:
-    if score is not None and not (_is_number(score) and math.isfinite(score)):
+def _coordinates(values: Iterable[Any], where: str) -> tuple[float, ...]:
+    """Numbers as floats: NaN and infinities stay (the box is then degenerate); an int too large is an error."""
+    out = []
+    for value in values:
+        try:
+            out.append(float(value))
+        except OverflowError:
+            raise _FileError(f"{where}: coordinate {show_value(value)} is too large for a float") from None
+    return tuple(out)
+
+
+def _make_box(coords: tuple[float, ...], score: Any, label: str | None, instance: str | None, where: str) -> _RawBox:
+    score_value = None if score is None else finite_float(score)
+    if score is not None and score_value is None:
         raise _FileError(f"{where}: score must be a finite number, got {_short_json(score)}")
-    x_min, y_min, x_max, y_max = (float(v) for v in coords)
-    return _RawBox((x_min, y_min, x_max, y_max), None if score is None else float(score), label, instance, where)
+    x_min, y_min, x_max, y_max = coords
+    return _RawBox((x_min, y_min, x_max, y_max), score_value, label, instance, where)
 
 
 def _instance(value: Any, where: str) -> str | None:
@@ -288,7 +322,7 @@ def _instance(value: Any, where: str) -> str | None:
         return None
     if _is_id(value):
         return str(value)
-    raise _FileError(f"{where}: instance must be a string or an integer, got {_kind(value)}")
+    raise _FileError(f"{where}: instance must be a string or an integer, got {_short_json(value)}")
 
 
 # ------------------------------------------------------------------------------------------------ checking
@@ -311,7 +345,10 @@ def _match_names(names: list[str], images: list[ImageInfo]) -> tuple[dict[str, i
             continue
         index = candidates[0]
         if index in name_of_index:
-            raise _FileError(f"names {name_of_index[index]!r} and {name!r} both match image {images[index].name!r}")
+            raise _FileError(
+                f"names {show_str(name_of_index[index])} and {show_str(name)} both match image "
+                f"{show_str(images[index].name)}"
+            )
         if name not in index_by_name:
             by_basename.append(name)
         index_of[name] = index
@@ -326,7 +363,7 @@ def _match_names(names: list[str], images: list[ImageInfo]) -> tuple[dict[str, i
         example = by_basename[0]
         warnings.append(
             f"matched {len(by_basename)} names in the boxes file to images by file name only "
-            f"(e.g. {example!r} -> {images[index_of[example]].name!r})"
+            f"(e.g. {show_str(example)} -> {show_str(images[index_of[example]].name)})"
         )
     if unknown:
         warnings.append(
@@ -432,7 +469,7 @@ def _boxes_to_json(boxes: ImageBoxes) -> list[list[float] | dict[str, Any]]:
 
 
 def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return is_number(value)
 
 
 def _is_id(value: Any) -> bool:
@@ -445,19 +482,17 @@ def _basename(name: str) -> str:
 
 
 def _kind(value: Any) -> str:
-    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null"}.get(
-        type(value), "a number"
-    )
+    return kind(value)
 
 
 def _short_json(value: Any, limit: int = 60) -> str:
-    text = json.dumps(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    """The value as JSON, cut to about ``limit`` characters (never recursing deep, never huge)."""
+    return show_value(value, limit)
 
 
 def _preview(items: list[str], quote: bool = True) -> str:
     if not items:
         return "(none)"
-    shown = [repr(item) if quote else item for item in items[:_PREVIEW_COUNT]]
+    shown = [show_str(item) if quote else one_line(item, 120) for item in items[:_PREVIEW_COUNT]]
     more = len(items) - _PREVIEW_COUNT
     return ", ".join(shown) + (f" and {more} more" if more > 0 else "")

@@ -12,11 +12,15 @@
 
 Model names and parameter orders are COLMAP's; so is the pixel convention, in which the principal point
 of a centred camera is ``(width / 2, height / 2)``.
+
+A JSON cameras file is read strictly: a key that appears twice in one object is an error (``json`` would
+keep the last one), and so are nesting too deep to read, integers of more than 4,300 digits, and
+parameters that are not finite numbers within float range. Every problem is one
+:class:`~prago_cli.errors.InputError` line naming the file, with long names cut to their start and size.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import shutil
@@ -30,6 +34,7 @@ from typing import Any
 
 from prago_cli.errors import InputError
 from prago_cli.io.images import read_exif_focal_px
+from prago_cli.io.untrusted import decode_utf8, finite_float, first_line, input_error, parse_json, show_str, show_value
 from prago_cli.types import CameraSpec, ImageInfo
 
 # COLMAP camera models prago supports, with their parameters in COLMAP's order.
@@ -128,9 +133,9 @@ def parse_camera_params(text: str) -> tuple[float, ...]:
         try:
             value = float(token)
         except ValueError:
-            raise InputError(f"camera parameter {token!r} is not a number (in {text!r})") from None
+            raise input_error(f"camera parameter {show_str(token)} is not a number (in {show_str(text)})") from None
         if not math.isfinite(value):
-            raise InputError(f"camera parameter {token!r} is not a finite number (in {text!r})")
+            raise input_error(f"camera parameter {show_str(token)} is not a finite number (in {show_str(text)})")
         values.append(value)
     return tuple(values)
 
@@ -141,7 +146,7 @@ def parse_camera_params(text: str) -> tuple[float, ...]:
 def _normalise_model(model: str) -> str:
     name = model.strip().upper()
     if name not in CAMERA_MODELS:
-        raise InputError(f"unknown camera model {model!r} (supported: {', '.join(CAMERA_MODELS)})")
+        raise input_error(f"unknown camera model {show_str(model)} (supported: {', '.join(CAMERA_MODELS)})")
     return name
 
 
@@ -218,9 +223,9 @@ def _cameras_from_file(path: Path, images: list[ImageInfo]) -> tuple[dict[int, C
         if entry is None:
             continue
         if entry.size is not None and entry.size != (image.width, image.height):
-            raise InputError(
-                f"the camera of image {image.name!r} is {entry.size[0]}x{entry.size[1]} but the image is "
-                f"{image.width}x{image.height}",
+            raise input_error(
+                f"the camera of image {show_str(image.name)} is {show_value(entry.size[0])}x{show_value(entry.size[1])} "
+                f"but the image is {image.width}x{image.height}",
                 path=path,
             )
         cameras[i] = CameraSpec(entry.model, image.width, image.height, entry.params, source="file")
@@ -230,13 +235,10 @@ def _cameras_from_file(path: Path, images: list[ImageInfo]) -> tuple[dict[int, C
 def _read_cameras_json(path: Path) -> tuple[dict[str, _FileCamera], _FileCamera | None]:
     """Cameras per image name, and the ``"*"`` default (or None)."""
     try:
-        document = json.loads(path.read_text(encoding="utf-8-sig"))
+        data = path.read_bytes()
     except OSError as err:
         raise InputError(f"cannot read cameras file: {err.strerror or err}", path=path) from err
-    except UnicodeDecodeError as err:
-        raise InputError(f"cameras file is not UTF-8 text (invalid byte at offset {err.start})", path=path) from None
-    except json.JSONDecodeError as err:
-        raise InputError(f"malformed JSON at line {err.lineno}, column {err.colno}: {err.msg}", path=path) from None
+    document = parse_json(decode_utf8(data, path, "cameras file"), path, "the cameras file")
     if not isinstance(document, dict):
         raise InputError(
             "a JSON cameras file must be an object mapping image names (or '*') to {'model', 'params'}", path=path
@@ -246,28 +248,31 @@ def _read_cameras_json(path: Path) -> tuple[dict[str, _FileCamera], _FileCamera 
 
 
 def _parse_json_camera(entry: Any, name: str, path: Path) -> _FileCamera:
-    where = "the default camera '*'" if name == _DEFAULT_ENTRY else f"the camera of {name!r}"
+    where = "the default camera '*'" if name == _DEFAULT_ENTRY else f"the camera of {show_str(name)}"
     if not isinstance(entry, dict) or not isinstance(entry.get("model"), str):
-        raise InputError(f"{where} must be an object with a 'model' name and 'params'", path=path)
+        raise input_error(f"{where} must be an object with a 'model' name and 'params'", path=path)
     params = entry.get("params")
     if not (isinstance(params, list) and all(_is_number(v) for v in params)):
-        raise InputError(f"{where}: 'params' must be a list of numbers", path=path)
+        raise input_error(f"{where}: 'params' must be a list of numbers, got {show_value(params)}", path=path)
+    values = tuple(finite_float(v) for v in params)
+    if any(v is None for v in values):
+        bad = next(p for p, v in zip(params, values) if v is None)
+        raise input_error(f"{where}: 'params' must be finite numbers, got {show_value(bad)}", path=path)
     has_width, has_height = "width" in entry, "height" in entry
     if has_width != has_height:
-        raise InputError(f"{where}: give both 'width' and 'height' or neither", path=path)
+        raise input_error(f"{where}: give both 'width' and 'height' or neither", path=path)
     size = None
     if has_width:
         if not all(_is_positive_int(entry[key]) for key in ("width", "height")):
-            raise InputError(f"{where}: 'width' and 'height' must be positive integers", path=path)
+            raise input_error(f"{where}: 'width' and 'height' must be positive integers", path=path)
         size = (entry["width"], entry["height"])
     try:
         model = _normalise_model(entry["model"])
     except InputError as err:
-        raise InputError(f"{where}: {err.message}", path=path) from None
-    values = tuple(float(v) for v in params)
+        raise input_error(f"{where}: {err.message}", path=path) from None
     problem = _camera_problem(model, values)
     if problem:
-        raise InputError(f"{where}: {problem}", path=path)
+        raise input_error(f"{where}: {problem}", path=path)
     return _FileCamera(model, values, size)
 
 
@@ -288,13 +293,12 @@ def _read_colmap_model(folder: Path) -> dict[str, _FileCamera]:
         try:
             reconstruction = pycolmap.Reconstruction(tmp)
         except Exception as err:  # pycolmap reports bad files as ValueError, IndexError, RuntimeError, ...
-            first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise InputError(f"cannot read COLMAP model: {first_line}", path=folder) from None
+            raise input_error(f"cannot read COLMAP model: {first_line(str(err)) or type(err).__name__}", path=folder) from None
     by_name = {}
     for image in reconstruction.images.values():
         camera = reconstruction.cameras[image.camera_id]
         model = camera.model.name
-        where = f"image {image.name!r} (COLMAP camera {image.camera_id})"
+        where = f"image {show_str(image.name)} (COLMAP camera {image.camera_id})"
         if model not in CAMERA_MODELS:
             raise InputError(
                 f"{where} uses camera model {model}, which prago does not support "
@@ -304,7 +308,7 @@ def _read_colmap_model(folder: Path) -> dict[str, _FileCamera]:
         params = tuple(float(v) for v in camera.params)
         problem = _camera_problem(model, params)
         if problem:
-            raise InputError(f"{where}: {problem}", path=folder)
+            raise input_error(f"{where}: {problem}", path=folder)
         by_name[image.name] = _FileCamera(model, params, (int(camera.width), int(camera.height)))
     return by_name
 
@@ -321,6 +325,6 @@ def _is_positive_int(value: Any) -> bool:
 
 
 def _preview(items: list[str], quote: bool = True) -> str:
-    shown = [repr(item) if quote else item for item in items[:_PREVIEW_COUNT]]
+    shown = [show_str(item) if quote else item for item in items[:_PREVIEW_COUNT]]
     more = len(items) - _PREVIEW_COUNT
     return ", ".join(shown) + (f" and {more} more" if more > 0 else "")

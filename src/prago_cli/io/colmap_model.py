@@ -2,8 +2,9 @@
 
 Layout, as ``colmap mapper`` writes it: ``OUT/0``, ``OUT/1``, ... one sub-model per connected
 component, largest first, plus ``OUT/prago_run.json``. Writing is atomic: everything goes to a
-temporary sibling folder that replaces ``OUT`` only once complete, so an interrupted or failed run
-leaves no half-written output and an existing output is untouched unless ``overwrite`` is set.
+temporary sibling folder that replaces ``OUT`` only once complete (:func:`commit_output_dir`: on Linux
+one exchange of the two folders), so an interrupted or failed run leaves no half-written output and an
+existing output is untouched unless ``overwrite`` is set.
 
 Every image of a model carries all its keypoints as ``points2D`` (prago pixels, which are COLMAP's);
 those in a track reference their ``point3D``, and each point carries its mean reprojection error. Cameras are written one per image, with the model and
@@ -15,7 +16,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -80,29 +83,162 @@ def update_camera_specs(rec, cameras: list[CameraSpec]) -> list[CameraSpec]:
     return out
 
 
+def check_output_dir(out: Path, overwrite: bool, what: str = "output") -> None:
+    """Fail at once, before any work, where ``out`` cannot become a model folder: it exists and ``overwrite``
+    is not set (:class:`OutputExistsError`), it exists and is not a folder, or its parent is missing, not a
+    folder or not writable (:class:`InputError`)."""
+    out = Path(out)
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise OutputExistsError(f"{what} already exists (pass --overwrite to replace it)", path=out)
+        if not out.is_dir():
+            raise InputError(f"{what} path exists and is not a folder", path=out)
+    _check_parent(out, what)
+
+
+def check_output_file(path: Path, overwrite: bool, what: str) -> None:
+    """As :func:`check_output_dir` for a file output (``--database``, ``--plot``, a boxes file)."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{what} path is a folder, expected a file name", path=path)
+    if path.exists() and not overwrite:
+        raise OutputExistsError(f"{what} already exists (pass --overwrite to replace it)", path=path)
+    _check_parent(path, what)
+
+
+def _check_parent(path: Path, what: str) -> None:
+    parent = path.absolute().parent
+    if not parent.exists():
+        raise InputError(f"the folder of the {what} does not exist", path=parent)
+    if not parent.is_dir():
+        raise InputError(f"the parent of the {what} is not a folder", path=parent)
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"the folder of the {what} is not writable", path=parent)
+
+
+# Seconds to pause inside :func:`commit_output_dir`, after the new output is complete and before it replaces
+# the old one: lets the kill tests (tests/cli/test_outputs.py, bench/bench_kill.py) hit the commit itself.
+COMMIT_PAUSE_ENV = "PRAGO_TEST_COMMIT_PAUSE_S"
+
+# Temporary siblings of an output folder: ``.OUT.tmp-<pid>-<random>`` (being written), ``.OUT.old-<pid>-<random>``
+# (the previous output, being removed). The pid says whether the run that made one is still alive.
+_TMP_KINDS = ("tmp", "old")
+
+
+def remove_stale_temporaries(out: Path) -> list[str]:
+    """Remove the temporary siblings of ``out`` left by runs that were killed (their process is gone).
+    Returns what was removed, for the run's warnings."""
+    out = Path(out)
+    parent = out.absolute().parent
+    removed = []
+    if not parent.is_dir():
+        return removed
+    for kind in _TMP_KINDS:
+        for path in parent.glob(f".{glob_escape(out.name)}.{kind}-*"):
+            pid = _owner_pid(path.name.rsplit(f".{kind}-", 1)[-1])
+            if pid is None or pid == os.getpid() or _alive(pid):
+                continue
+            shutil.rmtree(path, ignore_errors=True)
+            if not path.exists():
+                removed.append(str(path))
+    return removed
+
+
+def glob_escape(name: str) -> str:
+    import glob
+
+    return glob.escape(name)
+
+
+def _owner_pid(suffix: str) -> int | None:
+    head = suffix.split("-", 1)[0]
+    return int(head) if head.isdigit() else None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
 def prepare_output_dir(out: Path, overwrite: bool) -> Path:
     """Check the output path and return a fresh temporary sibling folder to write into."""
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise OutputExistsError("output already exists (pass --overwrite to replace it)", path=out)
-    if out.exists() and not out.is_dir():
-        raise InputError("output path exists and is not a folder", path=out)
-    parent = out.absolute().parent
-    if not parent.exists():
-        raise InputError("the parent folder of the output does not exist", path=parent)
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
+    check_output_dir(out, overwrite)
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.absolute().parent))
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where the system or the file
+    system does not offer it."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+    import errno
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    AT_FDCWD, RENAME_EXCHANGE = -100, 2
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if renameat2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
 
 
 def commit_output_dir(tmp: Path, out: Path) -> None:
-    """Move a completed temporary folder into place (replacing an old output only now)."""
+    """Move a completed temporary folder into place, replacing an old output only now.
+
+    On Linux the new and the old folder are exchanged in one step (``renameat2`` with ``RENAME_EXCHANGE``):
+    at every moment ``out`` is either the whole old output or the whole new one, and a kill at any point
+    leaves at most a temporary sibling, which the next run on ``out`` removes. Elsewhere (or on a file
+    system without the exchange) the old output is first renamed aside, then the new one renamed in: a kill
+    between the two leaves ``out`` missing, with the old copy in ``.OUT.old-*``. SIGINT and SIGTERM wait
+    until the commit is done.
+    """
     out = Path(out)
-    if out.exists():
-        trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.absolute().parent))
-        os.replace(out, trash / "old")
-        os.replace(tmp, out)
+    blocked = _block_signals()
+    try:
+        if os.environ.get(COMMIT_PAUSE_ENV):  # tests only: hold the commit open so that a kill lands inside it
+            import time
+
+            time.sleep(float(os.environ[COMMIT_PAUSE_ENV]))
+        if not out.exists():
+            os.replace(tmp, out)
+            return
+        if _exchange(tmp, out):
+            trash = tmp  # now holds the previous output
+        else:
+            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-{os.getpid()}-", dir=out.absolute().parent))
+            os.replace(out, trash / "old")
+            os.replace(tmp, out)
         shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, out)
+    finally:
+        _restore_signals(blocked)
+
+
+def _block_signals():
+    import signal
+
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
+def _restore_signals(previous) -> None:
+    import signal
+
+    if previous is not None:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def write_models(

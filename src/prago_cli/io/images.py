@@ -8,19 +8,36 @@
 
 Sizes are those of the *stored* pixel grid: EXIF orientation is ignored everywhere (as COLMAP does), so
 the decoded pixels, the header size and the boxes all refer to the same grid.
+
+Damaged files are errors, one :class:`~prago_cli.errors.InputError` line naming the file, never grey rows
+or a decoder's own line on the terminal. Before decoding, the file's structure is checked in Python (cheap:
+no pixels): a PNG must reach its ``IEND`` chunk with intact checksums on its critical chunks, a JPEG must
+hold an end-of-image marker (``FF D9``) after its start of scan, so truncated files fail with
+"truncated ...". OpenCV then decodes the bytes with the C-level stderr (file descriptor 2) redirected
+to a temporary file, under a lock (decoding is serialised; feature extraction decodes in threads, and
+the redirection is process-wide): libjpeg's "Corrupt JPEG data" / "Premature end of JPEG file" and
+libpng's errors become the InputError's reason, benign warnings (``libpng warning: iCCP ...``) are dropped,
+and anything else another thread wrote meanwhile is passed on to the real stderr. A zero-byte file is an
+error too.
 """
 
 from __future__ import annotations
 
 import os
 import struct
+import sys
+import tempfile
+import threading
+import zlib
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
 
 from prago_cli.errors import InputError
+from prago_cli.io.untrusted import first_line, input_error, show_str
 from prago_cli.types import ImageInfo
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png")
@@ -46,6 +63,19 @@ _DEFAULT_FOCAL_PLANE_UNIT = 2
 _FULL_FRAME_WIDTH_MM = 36.0
 # TIFF field types this parser reads: type -> (struct code, byte size).
 _TIFF_TYPES = {1: ("B", 1), 3: ("H", 2), 4: ("I", 4), 5: ("II", 8), 9: ("i", 4), 10: ("ii", 8)}
+
+# Decoding: one at a time, because the C-level stderr is redirected around it (process-wide).
+_DECODE_LOCK = threading.Lock()
+_CAPTURE_LIMIT = 1 << 16  # bytes of decoder output kept
+# Lines the decoders (OpenCV, libjpeg, libpng) write on stderr; they never reach the terminal.
+_DECODER_PREFIXES = (
+    "libpng ", "Corrupt JPEG data", "Premature end of JPEG file", "Invalid SOS parameters", "Warning: unknown JFIF",
+    "Unknown Adobe color transform", "Inconsistent progression sequence", "Application transferred too",
+    "Bogus ", "[ WARN:", "[ERROR:", "[ INFO:", "[DEBUG:", "JPEG datastream", "Not a JPEG file", "Unsupported marker",
+)
+# Of those, the ones that mean the pixels are damaged (anything else, e.g. an unknown JFIF revision, is benign).
+_CORRUPTION_PREFIXES = ("libpng error", "Corrupt JPEG data", "Premature end of JPEG file", "Inconsistent progression")
+_BENIGN_CORRUPTION = ("bad ICC marker",)  # metadata OpenCV does not use
 
 
 def list_images(root: Path) -> list[ImageInfo]:
@@ -99,7 +129,7 @@ def read_image(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """
     import cv2
 
-    bgr = _decode_bgr(path)
+    bgr = _decode_bgr(Path(path))
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
     return gray, rgb
@@ -129,13 +159,176 @@ def _image_size(path: Path) -> tuple[int, int]:
 
 
 def _decode_bgr(path: Path) -> np.ndarray:
-    """8-bit 3-channel BGR pixels in stored orientation; InputError when OpenCV cannot decode them."""
+    """8-bit 3-channel BGR pixels in stored orientation.
+
+    InputError (one line, naming the file) when the file is empty, unreadable, truncated (see
+    :func:`_structure_problem`), or when the decoder fails or reports damaged data.
+    """
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise InputError(f"cannot read image: {err.strerror or err}", path=path) from None
+    if not data:
+        raise InputError("image file is empty (0 bytes)", path=path)
+    problem = _structure_problem(data)
+    if problem:
+        raise input_error(f"cannot read image: {problem}", path=path)
+    bgr, decoder_lines = _decode_quietly(data)
+    damage = next((line for line in decoder_lines if _is_corruption(line)), None)
+    if bgr is None:
+        reason = damage or next(iter(decoder_lines), None)
+        detail = f" (decoder: {_decoder_reason(reason)})" if reason else ""
+        raise input_error(f"cannot read image: not a valid PNG/JPEG (corrupt or truncated?){detail}", path=path)
+    if damage:
+        raise input_error(f"cannot read image: corrupt image data (decoder: {_decoder_reason(damage)})", path=path)
+    return bgr
+
+
+def _decode_quietly(data: bytes) -> tuple[np.ndarray | None, list[str]]:
+    """OpenCV's decoding of ``data`` (None if it fails) and the decoder lines it wrote on stderr."""
     import cv2  # imported on first use: listing images with readable headers does not need it
 
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if bgr is None:
-        raise InputError("cannot read image: not a valid PNG/JPEG (corrupt or truncated?)", path=path)
-    return bgr
+    buffer = np.frombuffer(data, dtype=np.uint8)
+    with _DECODE_LOCK, _captured_stderr() as captured:
+        try:
+            bgr = cv2.imdecode(buffer, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        except cv2.error as err:  # e.g. an image larger than OpenCV's pixel limit
+            bgr = None
+            captured.append("[ERROR: " + first_line(str(err)).rsplit(" error: ", 1)[-1])
+    return bgr, _decoder_lines(captured)
+
+
+@contextmanager
+def _captured_stderr() -> Iterator[list[str]]:
+    """Redirect file descriptor 2 into a temporary file for the block; the list receives what was written.
+
+    Lines that are not a decoder's are written on to the real stderr afterwards. Without a usable file
+    descriptor 2 (closed, no temporary file) nothing is redirected.
+    """
+    captured: list[str] = []
+    try:
+        sys.stderr.flush()
+    except Exception:  # noqa: BLE001 - a replaced or closed sys.stderr: nothing of ours to flush
+        pass
+    try:
+        saved = os.dup(2)
+    except OSError:
+        yield captured
+        return
+    try:
+        sink = tempfile.TemporaryFile()
+    except OSError:
+        os.close(saved)
+        yield captured
+        return
+    try:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield captured
+        finally:
+            os.dup2(saved, 2)
+        sink.seek(0)
+        text = sink.read(_CAPTURE_LIMIT).decode("utf-8", "replace")
+        others = [line for line in text.splitlines(keepends=True) if line.strip() and not _is_decoder_line(line)]
+        captured[:0] = [line for line in text.splitlines() if line.strip() and _is_decoder_line(line)]
+        if others:
+            try:
+                os.write(2, "".join(others).encode("utf-8", "replace"))
+            except OSError:
+                pass
+    finally:
+        sink.close()
+        os.close(saved)
+
+
+def _decoder_lines(captured: list[str]) -> list[str]:
+    return [line.strip() for line in captured if line.strip()]
+
+
+def _is_decoder_line(line: str) -> bool:
+    return line.lstrip().startswith(_DECODER_PREFIXES)
+
+
+def _is_corruption(line: str) -> bool:
+    return line.startswith(_CORRUPTION_PREFIXES) and not any(benign in line for benign in _BENIGN_CORRUPTION)
+
+
+def _decoder_reason(line: str) -> str:
+    """A decoder line without its library prefix, bounded."""
+    for prefix in ("libpng error: ", "libpng warning: "):
+        if line.startswith(prefix):
+            line = line[len(prefix):]
+    return first_line(line)[:120]
+
+
+def _structure_problem(data: bytes) -> str | None:
+    """Why a PNG or JPEG is truncated or (PNG) fails a checksum, or None; other formats are left to OpenCV."""
+    if data.startswith(_PNG_SIGNATURE):
+        return _png_problem(data)
+    if data.startswith(_JPEG_SOI):
+        return _jpeg_problem(data)
+    return None
+
+
+def _png_problem(data: bytes) -> str | None:
+    """Walk the chunks to ``IEND``: truncation, an invalid chunk type, or a critical chunk's CRC mismatch."""
+    view = memoryview(data)
+    offset, size = len(_PNG_SIGNATURE), len(data)
+    while True:
+        if offset + 12 > size:
+            return f"truncated PNG (the file ends after {size:,} bytes, before its IEND chunk)"
+        length, chunk_type = struct.unpack_from(">I4s", data, offset)
+        if not chunk_type.isalpha():
+            return f"corrupt PNG (invalid chunk type {show_str(chunk_type.decode('latin-1'))} at byte {offset:,})"
+        end = offset + 12 + length
+        if end > size:
+            name = chunk_type.decode("ascii")
+            return f"truncated PNG (the file ends after {size:,} bytes, inside its {name} chunk)"
+        if chunk_type[0] & 0x20 == 0:  # critical chunk (IHDR, PLTE, IDAT, IEND): its CRC must match
+            (crc,) = struct.unpack_from(">I", data, end - 4)
+            if zlib.crc32(view[offset + 4 : end - 4]) != crc:
+                return f"corrupt PNG (checksum error in its {chunk_type.decode('ascii')} chunk at byte {offset:,})"
+        if chunk_type == b"IEND":
+            return None
+        offset = end
+
+
+def _jpeg_problem(data: bytes) -> str | None:
+    """Truncation: the header segments run past the end, or no end-of-image marker follows the start of scan.
+
+    Other damage (a bad marker, corrupt entropy-coded data) is left to the decoder, which reports it.
+    """
+    size = len(data)
+    truncated = f"truncated JPEG (the file ends after {size:,} bytes, "
+    pos = len(_JPEG_SOI)
+    while True:
+        if pos >= size:
+            return truncated + "in its headers)"
+        if data[pos] != 0xFF:
+            return None
+        while pos < size and data[pos] == 0xFF:  # fill bytes
+            pos += 1
+        if pos >= size:
+            return truncated + "in its headers)"
+        marker = data[pos]
+        pos += 1
+        if marker in _JPEG_STANDALONE_MARKERS:
+            continue
+        if marker == _JPEG_EOI:
+            return None  # no image data: the decoder says so
+        if pos + 2 > size:
+            return truncated + "in its headers)"
+        length = struct.unpack_from(">H", data, pos)[0]
+        if length < 2:
+            return None
+        if marker == _JPEG_SOS:
+            break
+        pos += length
+        if pos > size:
+            return truncated + "in its headers)"
+    if data.find(b"\xff\xd9", pos) < 0:
+        return truncated + "before its end-of-image marker)"
+    return None
 
 
 def _header_size(f: BinaryIO) -> tuple[int, int] | None:

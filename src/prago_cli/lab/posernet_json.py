@@ -38,7 +38,13 @@ relative pose ``prago_support`` (observable support: inliers, keypoints, matched
 associations: never a network input).
 
 Files written by :func:`write_posernet_json` hold one graph per line, so :func:`iter_posernet_json`
-streams them graph by graph; any other valid file is read with ``json.load``.
+streams them graph by graph; any other valid file is read whole.
+
+The reader is strict about the JSON itself: a key that appears twice in one object (``json`` would keep
+the last one) is an error, and so are nesting too deep to read and integers of more than 4,300 digits.
+Matrices and boxes must be finite numbers within float range. Any malformed graph is one
+:class:`InputError` line naming the file and the graph (``train[3] camera '12': ...``), never a
+``TypeError`` or ``KeyError``; quoted names are cut to their start and size.
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ import numpy as np
 from prago_cli.errors import InputError
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.geometry.rotations import angle_between
+from prago_cli.io.untrusted import decode_utf8, finite_float, first_line, input_error, parse_json, show_str, show_value
 
 __all__ = [
     "ESTIMATE_SOURCES",
@@ -182,7 +189,7 @@ def _pose_close(a: Rigid3, b: Rigid3) -> bool:
 def _matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
     try:
         M = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(f"{where}: expected a {shape[0]}x{shape[1]} matrix of numbers") from None
     if M.shape != shape or not np.all(np.isfinite(M)):
         raise InputError(f"{where}: expected a finite {shape[0]}x{shape[1]} matrix, got shape {M.shape}")
@@ -198,10 +205,46 @@ def _rigid(value: Any, where: str) -> Rigid3:
 
 
 def _box_list(value: Any, where: str) -> np.ndarray:
-    B = np.asarray(value if value else np.zeros((0, 4)), dtype=np.float64)
-    if B.ndim != 2 or B.shape[1] != 4:
-        raise InputError(f"{where}: expected a list of [x_min, y_min, x_max, y_max] boxes")
+    if not isinstance(value, list):
+        raise InputError(f"{where}: expected a list of [x_min, y_min, x_max, y_max] boxes, got {show_value(value)}")
+    try:
+        B = np.asarray(value if value else np.zeros((0, 4)), dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        B = np.zeros(0)
+    if B.ndim != 2 or B.shape[1] != 4 or not np.all(np.isfinite(B)):
+        raise InputError(f"{where}: expected a list of [x_min, y_min, x_max, y_max] boxes of finite numbers")
     return B.reshape(-1, 4)
+
+
+def _box(value: Any, where: str) -> tuple[float, ...]:
+    values = tuple(finite_float(v) for v in value) if isinstance(value, list) else ()
+    if len(values) != 4 or any(v is None for v in values):
+        raise InputError(f"{where}: expected a box of 4 finite numbers, got {show_value(value)}")
+    return values  # type: ignore[return-value]
+
+
+def _match_rows(matches: list, where: tuple[str, str]) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+    """``(bb_i, bb_f)`` of each match; ``where`` is the text before and after the match index in messages."""
+    rows = []
+    for k, m in enumerate(matches):
+        if not isinstance(m, dict) or "bb_i" not in m or "bb_f" not in m:
+            raise InputError(f"{where[0]}{k}{where[1]}: needs 'bb_i' and 'bb_f' boxes")
+        w = f"{where[0]}{k}{where[1]}"
+        rows.append((_box(m["bb_i"], w), _box(m["bb_f"], w)))
+    return rows
+
+
+def _split_where(split: str, k: int) -> str:
+    return f"{split}[{k}]" if split in _SPLITS else f"{show_str(split)}[{k}]"
+
+
+def _object(value: Any, where: str, default: Any = None) -> dict:
+    """``value`` if it is an object, ``{}`` for null / absent; InputError otherwise."""
+    if value is None:
+        return {} if default is None else default
+    if not isinstance(value, dict):
+        raise InputError(f"{where} must be an object, got {show_value(value)}")
+    return value
 
 
 class _BoxIndex:
@@ -223,7 +266,21 @@ class _BoxIndex:
 
 
 def graph_from_json(g: Any, where: str = "graph") -> PoserGraph:
-    """One graph object (parsed JSON) -> :class:`PoserGraph` (the reader of ``methods.md`` 1.8)."""
+    """One graph object (parsed JSON) -> :class:`PoserGraph` (the reader of ``methods.md`` 1.8).
+
+    Raises :class:`InputError` (without a path: the caller adds the file) for any malformed graph.
+    """
+    try:
+        return _graph_from_json(g, where)
+    except InputError as err:
+        raise input_error(err.message) from None
+    except (TypeError, ValueError, KeyError, IndexError, AttributeError, OverflowError, RecursionError) as err:
+        # a structure none of the checks below foresaw: still one line naming the graph
+        detail = first_line(str(err))[:80]
+        raise input_error(f"{where}: malformed graph ({type(err).__name__}{': ' + detail if detail else ''})") from None
+
+
+def _graph_from_json(g: Any, where: str) -> PoserGraph:
     if not isinstance(g, dict) or not isinstance(g.get("cameras"), dict):
         raise InputError(f"{where}: a graph needs a 'cameras' object")
     cam_ids = list(g["cameras"].keys())  # JSON order = node order
@@ -234,7 +291,7 @@ def graph_from_json(g: Any, where: str = "graph") -> PoserGraph:
     cameras: list[PoserCamera] = []
     for cid in cam_ids:
         c = g["cameras"][cid]
-        w = f"{where} camera {cid!r}"
+        w = f"{where} camera {show_str(cid)}"
         if not isinstance(c, dict):
             raise InputError(f"{w}: expected an object")
         if "camera_to_world" not in c or "K" not in c:
@@ -242,6 +299,12 @@ def graph_from_json(g: Any, where: str = "graph") -> PoserGraph:
         T = _rigid(c["camera_to_world"], f"{w} camera_to_world").matrix()
         K = _matrix(c["K"], (3, 3), f"{w} K")
         size = c.get("image_size", DEFAULT_IMAGE_SIZE)
+        if not (isinstance(size, (list, tuple)) and len(size) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) and 0 < v < 1 << 31 for v in size)):
+            raise InputError(f"{w}: 'image_size' must be [width, height] positive integers, got {show_value(size)}")
+        if "image_path" in c and c["image_path"] is not None and not isinstance(c["image_path"], str):
+            raise InputError(f"{w}: 'image_path' must be a string, got {show_value(c['image_path'])}")
+        _object(c.get("matches"), f"{w} 'matches'")
         extra = {k: v for k, v in c.items() if k not in ("camera_to_world", "K", "K_i", "matches", "image_path", "image_size")}
         cameras.append(PoserCamera(str(cid), T, K, int(size[0]), int(size[1]), c.get("image_path"), extra))
 
@@ -251,9 +314,14 @@ def graph_from_json(g: Any, where: str = "graph") -> PoserGraph:
     cov = det.get("covisibility")
     if cov is None:
         raise InputError(f"{where}: 'detections' has no 'covisibility' matrix")
-    cov = np.asarray(cov, dtype=np.float64)
+    try:
+        cov = np.asarray(cov, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"{where}: covisibility must be an {n}x{n} matrix of numbers") from None
     if cov.shape != (n, n):
         raise InputError(f"{where}: covisibility is {cov.shape}, but the graph has {n} cameras")
+    if not np.all(np.isfinite(cov)):
+        raise InputError(f"{where}: covisibility must be finite numbers")
     covisible = cov > 0.5
     covisible = covisible | covisible.T
 
@@ -264,13 +332,17 @@ def graph_from_json(g: Any, where: str = "graph") -> PoserGraph:
     dcam = det.get("detection_cam")
     if bb is not None and dcam is not None:
         bb = _box_list(bb, f"{where} detection_bb")
+        if not isinstance(dcam, list):
+            raise InputError(f"{where}: detection_cam must be a list of camera ids, got {show_value(dcam)}")
         if len(dcam) != len(bb):
             raise InputError(f"{where}: detection_bb has {len(bb)} boxes but detection_cam {len(dcam)} entries")
         dseq = det.get("detection_seq") or [None] * len(bb)
+        if not isinstance(dseq, list):
+            raise InputError(f"{where}: detection_seq must be a list, got {show_value(dseq)}")
         lists: list[list] = [[] for _ in range(n)]
         for k, (box, cid) in enumerate(zip(bb, dcam)):
-            if str(cid) not in node:
-                raise InputError(f"{where}: detection {k} belongs to unknown camera {cid!r}")
+            if not isinstance(cid, (str, int)) or isinstance(cid, bool) or str(cid) not in node:
+                raise InputError(f"{where}: detection {k} belongs to unknown camera {show_value(cid)}")
             lists[node[str(cid)]].append(box)
             if k < len(dseq) and seq[node[str(cid)]] is None:
                 seq[node[str(cid)]] = dseq[k]
@@ -279,28 +351,22 @@ def graph_from_json(g: Any, where: str = "graph") -> PoserGraph:
 
     # Matched detection pairs of every covisible pair, from cameras[id_i].matches[id_j] (bb_i in i, bb_f in j).
     pair_lists: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    match_lists: dict[tuple[int, int], tuple[list, tuple[str, str]]] = {}
     for a, cid in enumerate(cam_ids):
-        matches = g["cameras"][cid].get("matches") or {}
-        for other, lst in matches.items():
-            if str(other) not in node:
-                raise InputError(f"{where} camera {cid!r}: matches refer to unknown camera {other!r}")
-            b = node[str(other)]
-            if a < b:  # the reverse lists repeat the same pairs swapped; the forward list is authoritative
-                rows = []
-                for k, m in enumerate(lst):
-                    try:
-                        bi, bf = tuple(float(v) for v in m["bb_i"]), tuple(float(v) for v in m["bb_f"])
-                    except (KeyError, TypeError, ValueError):
-                        raise InputError(f"{where} camera {cid!r} match {k} with {other!r}: needs 'bb_i' and 'bb_f' boxes") from None
-                    if len(bi) != 4 or len(bf) != 4:
-                        raise InputError(f"{where} camera {cid!r} match {k} with {other!r}: boxes need 4 numbers")
-                    rows.append((boxes.index(a, bi), boxes.index(b, bf)))
-                pair_lists[(a, b)] = rows
-    for a, cid in enumerate(cam_ids):  # pairs listed only in the reverse direction
         for other, lst in (g["cameras"][cid].get("matches") or {}).items():
-            b = node[str(other)]
-            if a > b and (b, a) not in pair_lists:
-                pair_lists[(b, a)] = [(boxes.index(b, tuple(map(float, m["bb_f"]))), boxes.index(a, tuple(map(float, m["bb_i"])))) for m in lst]
+            w = f"{where} camera {show_str(cid)}"
+            if other not in node:
+                raise InputError(f"{w}: matches refer to unknown camera {show_str(other)}")
+            if not isinstance(lst, list):
+                raise InputError(f"{w}: matches with {show_str(other)} must be a list, got {show_value(lst)}")
+            match_lists[(a, node[other])] = (lst, (f"{w} match ", f" with {show_str(other)}"))
+    # the reverse lists repeat the same pairs swapped; the forward list (i < j) is authoritative
+    for (a, b), (lst, w) in match_lists.items():
+        if a < b:
+            pair_lists[(a, b)] = [(boxes.index(a, bi), boxes.index(b, bf)) for bi, bf in _match_rows(lst, w)]
+    for (a, b), (lst, w) in match_lists.items():  # pairs listed only in the reverse direction
+        if a > b and (b, a) not in pair_lists:
+            pair_lists[(b, a)] = [(boxes.index(b, bf), boxes.index(a, bi)) for bi, bf in _match_rows(lst, w)]
 
     rel = g.get("relative_poses") or {}
     if not isinstance(rel, dict):
@@ -313,16 +379,16 @@ def graph_from_json(g: Any, where: str = "graph") -> PoserGraph:
             if not covisible[i, j]:
                 continue
             ci, cj = cam_ids[i], cam_ids[j]
-            fwd = (rel.get(ci) or {}).get(cj)
-            bwd = (rel.get(cj) or {}).get(ci)
+            fwd = _object(rel.get(ci), f"{where} relative_poses[{show_str(ci)}]").get(cj)
+            bwd = _object(rel.get(cj), f"{where} relative_poses[{show_str(cj)}]").get(ci)
             gt = relative_from_c2w(cameras[i].world_from_cam, cameras[j].world_from_cam)
-            w = f"{where} relative_poses[{ci!r}][{cj!r}]"
+            w = f"{where} relative_poses[{show_str(ci)}][{show_str(cj)}]"
             est: dict[str, Rigid3] = {}
             for src in _SOURCES_WITH_GT:
                 if isinstance(fwd, dict) and src in fwd and fwd[src] is not None:
                     pose = _rigid(fwd[src], f"{w}[{src!r}]")
                 elif isinstance(bwd, dict) and src in bwd and bwd[src] is not None:
-                    pose = _rigid(bwd[src], f"{where} relative_poses[{cj!r}][{ci!r}][{src!r}]").inverse()
+                    pose = _rigid(bwd[src], f"{where} relative_poses[{show_str(cj)}][{show_str(ci)}][{src!r}]").inverse()
                     if src != "ground_truth":
                         pose = Rigid3(pose.R, pose.t / max(float(np.linalg.norm(pose.t)), 1e-300))
                     fallbacks[src] += 1
@@ -338,12 +404,13 @@ def graph_from_json(g: Any, where: str = "graph") -> PoserGraph:
             rows = pair_lists.get((i, j), [])
             edges.append(PoserEdge(
                 i=i, j=j, pairs=np.array(rows, dtype=np.int64).reshape(-1, 2), ground_truth=gt, estimates=est,
-                support=dict(entry.get("prago_support") or {}), status=dict(entry.get("prago_status") or {}),
-                truth=dict(entry.get("prago_truth") or {}),
+                support=dict(_object(entry.get("prago_support"), f"{w} 'prago_support'")),
+                status=dict(_object(entry.get("prago_status"), f"{w} 'prago_status'")),
+                truth=dict(_object(entry.get("prago_truth"), f"{w} 'prago_truth'")),
             ))
     return PoserGraph(
         cameras=cameras, detections=boxes.arrays(), covisibility=np.rint(cov).astype(np.int64), edges=edges,
-        detection_seq=seq, origin=g.get("origin"), meta=dict(g.get("prago_meta") or {}),
+        detection_seq=seq, origin=g.get("origin"), meta=dict(_object(g.get("prago_meta"), f"{where} 'prago_meta'")),
         missing={k: v for k, v in missing.items() if v}, inverted_fallbacks={k: v for k, v in fallbacks.items() if v},
     )
 
@@ -415,7 +482,7 @@ def iter_posernet_json(path: Path, splits: Iterable[str] | None = None) -> Itera
     """Yield ``(split, index, graph)`` for every graph of the file, split by split.
 
     Files written by :func:`write_posernet_json` are streamed line by line (constant memory); any other
-    file is parsed whole with ``json.load``. ``splits`` restricts the splits read (default: all).
+    file is parsed whole. ``splits`` restricts the splits read (default: all).
     No file-level convention check here: :func:`read_posernet_json` does it.
     """
     path = Path(path)
@@ -424,12 +491,14 @@ def iter_posernet_json(path: Path, splits: Iterable[str] | None = None) -> Itera
         if _streamable(path):
             yield from _iter_streamed(path, wanted)
             return
-        with _open_text(path) as f:
-            doc = json.load(f)
-    except json.JSONDecodeError as err:
-        raise InputError(f"malformed JSON at line {err.lineno}, column {err.colno}: {err.msg}", path=path) from None
     except UnicodeDecodeError as err:
-        raise InputError(f"not UTF-8 text (invalid byte at offset {err.start})", path=path) from None
+        raise InputError(f"not UTF-8 text (invalid byte at offset {err.start:,})", path=path) from None
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise InputError(f"cannot read graph file: {err.strerror or err}", path=path) from None
+    doc = parse_json(decode_utf8(data, path, "graph file"), path, "the graph file")
+    del data
     if not isinstance(doc, dict) or not any(isinstance(doc.get(s), list) for s in doc if s != "prago"):
         raise InputError("expected an object with 'train' and/or 'test' lists of graphs", path=path)
     for split, graphs in doc.items():
@@ -437,9 +506,10 @@ def iter_posernet_json(path: Path, splits: Iterable[str] | None = None) -> Itera
             continue
         for k, g in enumerate(graphs):
             try:
-                yield split, k, graph_from_json(g, f"{split}[{k}]")
+                graph = graph_from_json(g, _split_where(split, k))
             except InputError as err:
-                raise InputError(err.message, path=path) from None
+                raise input_error(err.message, path=path) from None
+            yield split, k, graph
 
 
 def _iter_streamed(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, int, PoserGraph]]:
@@ -450,19 +520,20 @@ def _iter_streamed(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, i
             if lineno == 1 or not s or s in ("]", "],", "}", "]}"):
                 continue
             if s.startswith('"') and s.endswith("["):  # '"train": ['
-                split, k = json.loads(s[:-1].rstrip()[:-1]), 0
+                name = s[:-1].rstrip()
+                split, k = parse_json(name[:-1] if name.endswith(":") else name, path, "the graph file", lineno), 0
+                if not isinstance(split, str):
+                    raise InputError(f"line {lineno:,}: expected a split name such as \"train\": [", path=path)
                 continue
             if split is None:
-                raise InputError(f"line {lineno}: graph outside a split", path=path)
+                raise InputError(f"line {lineno:,}: graph outside a split", path=path)
             if wanted is None or split in wanted:
+                g = parse_json(s.rstrip(","), path, "the graph file", lineno)
                 try:
-                    g = json.loads(s.rstrip(","))
-                except json.JSONDecodeError as err:
-                    raise InputError(f"malformed JSON at line {lineno}, column {err.colno}: {err.msg}", path=path) from None
-                try:
-                    yield split, k, graph_from_json(g, f"{split}[{k}]")
+                    graph = graph_from_json(g, _split_where(split, k))
                 except InputError as err:
-                    raise InputError(err.message, path=path) from None
+                    raise input_error(err.message, path=path) from None
+                yield split, k, graph
             k += 1
 
 
@@ -474,9 +545,12 @@ def read_header(path: Path) -> dict[str, Any]:
     with _open_text(path) as f:
         first = f.readline().strip().rstrip(",")
     try:
-        return json.loads(first + "}")["prago"]
-    except (json.JSONDecodeError, KeyError):
-        raise InputError("malformed prago header line", path=path) from None
+        header = parse_json(first + "}", path, "the header line")
+    except InputError as err:
+        raise input_error(f"malformed prago header line ({err.message})", path=path) from None
+    if not isinstance(header, dict) or not isinstance(header.get("prago"), dict):
+        raise InputError("malformed prago header line", path=path)
+    return header["prago"]
 
 
 def read_posernet_json(path: Path, splits: Iterable[str] | None = None, check_estimates: bool = True) -> dict[str, list[PoserGraph]]:

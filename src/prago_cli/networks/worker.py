@@ -224,9 +224,27 @@ class NetworkWorker:
                 pass
 
 
+def _die_with_parent() -> None:
+    """Linux: the kernel sends SIGKILL to this process when its parent dies (also a SIGKILL of ``prago run``),
+    so that no worker outlives the run, importing torch for nobody."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        import signal
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):  # pragma: no cover - no prctl: the closed pipe still stops it
+        pass
+
+
 def _serve(folder: Path) -> None:
     import signal
 
+    _die_with_parent()
+    if os.getppid() == 1:  # the parent is already gone
+        return
     # Ctrl-C reaches the whole process group: the parent handles it and kills this process
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     out = os.fdopen(os.dup(1), "wb")
@@ -276,4 +294,10 @@ def _serve(folder: Path) -> None:
 
 
 if __name__ == "__main__":
-    _serve(Path(sys.argv[1]))
+    try:
+        _serve(Path(sys.argv[1]))
+    except (BrokenPipeError, EOFError):  # the parent is gone (killed, or closed the pipe): nothing to tell anyone
+        try:
+            sys.stderr.close()
+        finally:
+            os._exit(0)

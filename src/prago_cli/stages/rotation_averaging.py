@@ -266,6 +266,12 @@ def average_rotations(
 
     Returns:
         (n, 3, 3) ``cam_from_world`` rotations, gauge fixed by the best-connected camera.
+
+    Kept by hand (``bench/bench_vs_pycolmap.py``, rows "5 rotation averaging", 2026-12-18): GLOMAP's averager
+    with its defaults is worse on both dev sets (TUM median 0.857 vs 0.667 deg, fountain 0.147 vs 0.044 deg);
+    with inlier-count weights it ties the medians (0.662 / 0.044) but is worse on the hard TUM subsets (by
+    3.5-11.7 deg on g008, g010, g016). GLOMAP's solver started from this path's spanning-tree starts
+    (``skip_initialization``) was tried as a candidate start and gave 0.857 / 0.147 deg: not added.
     """
     if n == 1:
         return np.eye(3)[None]

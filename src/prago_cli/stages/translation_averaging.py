@@ -441,6 +441,13 @@ def position_cameras(
     3. BATA (:func:`average_translations`);
     4. the point-based positioning (:func:`refine_positions_with_points`) on the tracks of the re-estimated
        directions' inliers, where ``positioning_cfg.enabled`` and the component has 3 or more cameras.
+
+    Against ``pycolmap.run_global_positioning`` on the same rotations and tracks (``bench/bench_vs_pycolmap.py``,
+    rows "6 positioning", 2026-12-18) GLOMAP's positioner is more accurate in the median (TUM 0.0252 vs
+    0.0283 m, fountain 0.0152 vs 0.0162 m; from BATA's centres 0.0250 / 0.0135 m) though prago is better on
+    11-13 of the 20 TUM subsets; it is not bit-reproducible (1e-11 between runs) and 3-10x slower on fountain.
+    Kept for now: switching changes every output, and belongs with the bundle-adjustment accuracy work,
+    measured end to end there.
     """
     from prago_cli.stages.triangulation import build_tracks
     from prago_cli.stages.view_graph import UnionFind

@@ -130,6 +130,11 @@ def triangulate_tracks(
 
     Returns:
         (points (P, 3), tracks (P arrays (L, 2)), mean reprojection errors (P,) in pixels).
+
+    Kept by hand (``bench/bench_vs_pycolmap.py``, rows "7 triangulation + filter", 2026-12-18): pycolmap's
+    ``triangulate_multi_view_point`` + ``ObservationManager.filter_all_points3D`` at the same 4 px / 1.5 deg
+    keeps 4.7 % more observations on TUM and 1.0 % fewer on fountain at the same error (0.49 / 0.41 px), in
+    the same time; run on prago's output, pycolmap's filter finds nothing left to remove.
     """
     pycams = {k: cameras[k].to_pycolmap() for k in cam_from_world}
     P_of = {k: np.hstack([p.R, p.t[:, None]]) for k, p in cam_from_world.items()}

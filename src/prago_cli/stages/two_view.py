@@ -105,6 +105,11 @@ def solve_essential(
     Returns ``(cam2_from_cam1, E, inlier_mask)`` with a unit-norm translation, ``E`` for normalised
     coordinates, and the mask of essential-matrix inliers that are also in front of both cameras;
     None when no model is found.
+
+    OpenCV's USAC rather than pycolmap's estimators (``bench/bench_vs_pycolmap.py``, rows "4 relative pose",
+    2026-12-18): at the same 1 px, ``pycolmap.estimate_relative_pose`` ties on TUM (median 1.455 vs 1.486 deg
+    over the gated pairs), is 4x worse on fountain (0.059 vs 0.240 deg), and is 7-10x slower per pair; with
+    ``refine_relative_pose`` or ``estimate_essential_matrix`` it ties at best, still 7-10x slower.
     """
     if len(x1) < 5:
         return None

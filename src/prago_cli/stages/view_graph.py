@@ -65,7 +65,11 @@ class UnionFind:
 
 def connected_components(n: int, edges) -> list[list[int]]:
     """Components of the graph on ``0..n-1`` (scipy's ``csgraph``), each sorted, largest first (ties: the
-    smallest first member first)."""
+    smallest first member first).
+
+    ``bench/bench_vs_pycolmap.py``, rows "3 connected components": the same partitions as a union-find;
+    csgraph is 2.4x faster on 20,000-node graphs, the union-find 20x faster (30 against 590 microseconds)
+    on view-graph-sized ones, where neither matters."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components as _cc
 
