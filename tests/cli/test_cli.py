@@ -398,3 +398,12 @@ def test_colmap_model_analyzer_reports_the_reprojection_error_prago_prints(tmp_p
     assert analyzed > 0.1  # every point carries its error (COLMAP reads -1 as none and reports 0)
     assert abs(analyzed - recorded) < 1e-5
     assert f"{analyzed:.2f}" == f"{printed:.2f}"
+
+
+def test_help_lists_every_command_and_the_lab_loads_on_demand():
+    res = invoke(["--help"])
+    assert res.exit_code == 0
+    for name in ("run", "eval", "detect", "export", "info", "synth", "train", "bench"):
+        assert f"  {name} " in res.output
+    res = invoke(["synth", "--help"])
+    assert res.exit_code == 0 and "graphs" in res.output

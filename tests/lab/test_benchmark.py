@@ -174,3 +174,12 @@ def test_cli_missing_file_is_one_line(tmp_path):
     res = CliRunner().invoke(bench_cmd, [str(tmp_path / "nope.json")])
     assert res.exit_code == EXIT_INPUT
     assert "nope.json" in res.output and len(res.output.strip().splitlines()) == 1
+
+
+def test_cli_a_split_with_no_graphs_is_an_input_error(tmp_path):
+    path = tmp_path / "graphs.json"
+    write_posernet_json(path, {"train": list(generate_graphs(1, seed=4, split="train", cfg=SynthConfig(), workers=1))})
+    res = CliRunner().invoke(bench_cmd, [str(path), "--workers", "1"])  # --split test by default
+    assert res.exit_code == EXIT_INPUT
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and "no graphs in the 'test' split" in lines[0] and "graphs.json" in lines[0]

@@ -258,6 +258,11 @@ def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = N
         if pool is not None:
             pool.close()
             pool.join()
+    if count == 0:
+        from prago_cli.errors import InputError
+
+        raise InputError(f"no graphs in the {split!r} split (a `prago synth graphs` file holds the train split unless "
+                         "--num-test or --split test was given; try --split train)", path=path)
     summary = {p: summarize(v) for p, v in per_pipeline.items()}
     raw = np.array(edges.get("raw", []))
     out: dict = {"n_graphs": count, "pipelines": {p: summary[p] for p in PIPELINES + ORACLE_PIPELINES if p in summary}}
