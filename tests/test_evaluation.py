@@ -358,3 +358,41 @@ def test_bad_model_folders_raise_input_error(tmp_path: Path):
     with pytest.raises(InputError) as err:
         load_poses(bad)
     assert err.value.path == str(bad)
+
+
+def test_images_without_ground_truth_are_an_error_naming_the_ground_truth_model(tmp_path: Path):
+    gt = make_gt(4, seed=21)
+    names = sorted(gt)
+    ids = {name: k + 1 for k, name in enumerate(names)}
+    write_model(tmp_path / "gt", gt, binary=False, ids=ids)
+    write_model(tmp_path / "pred", gt, binary=True, ids=ids)
+    long_name = "x" * 5000 + ".png"
+    evaluated = names + ["extra.png", long_name] + [f"more{k}.png" for k in range(6)]
+    with pytest.raises(InputError) as err:
+        evaluate_model_dir(tmp_path / "gt", tmp_path / "pred", evaluated)
+    text = str(err.value)
+    assert err.value.path == str(tmp_path / "gt") and text.startswith(str(tmp_path / "gt") + ": ")
+    assert "8 of the 12 evaluated images have no ground-truth pose in this ground-truth model" in text
+    assert "'extra.png'" in text and "(5,004 characters)" in text and "and 3 more" in text
+    assert "\n" not in text and len(text) < 400
+    # an empty list of images names the run
+    with pytest.raises(InputError) as err:
+        evaluate_model_dir(tmp_path / "gt", tmp_path / "pred", [])
+    assert err.value.path == str(tmp_path / "pred") and "empty" in str(err.value)
+    # evaluate() alone knows no file, but its message is as short
+    with pytest.raises(InputError) as err:
+        evaluate(gt, gt, evaluated)
+    assert "no ground-truth pose" in str(err.value) and len(str(err.value)) < 400
+
+
+def test_an_unreadable_model_is_one_short_line(tmp_path: Path):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "cameras.txt").write_text("1 PINHOLE 640 480 " + "9" * 2000 + " 1 2 3\n")
+    (bad / "images.txt").write_text("1 1 0 0 0 0 0 0 1 a.png\n\n")
+    (bad / "points3D.txt").write_text("")
+    with pytest.raises(InputError) as err:
+        load_poses(bad)
+    text = str(err.value)
+    assert err.value.path == str(bad) and "cannot read COLMAP model" in text
+    assert "\n" not in text and len(text) < 400

@@ -209,9 +209,14 @@ def load_poses(path: Path) -> dict[str, Rigid3]:
     for image in rec.images.values():
         if not image.has_pose:
             continue
-        if image.name in poses:
-            raise input_error(f"image name {show_str(image.name)} appears twice in the model", path=path)
-        poses[image.name] = rigid_from_pycolmap(image.cam_from_world())
+        try:
+            name = image.name
+        except UnicodeDecodeError as err:  # pycolmap hands names over as UTF-8
+            raise InputError(f"image {image.image_id}: its name is not UTF-8 text (invalid byte at offset {err.start})",
+                             path=path) from None
+        if name in poses:
+            raise input_error(f"image name {show_str(name)} appears twice in the model", path=path)
+        poses[name] = rigid_from_pycolmap(image.cam_from_world())
     return poses
 
 

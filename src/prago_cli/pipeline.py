@@ -23,7 +23,7 @@ from prago_cli.errors import InputError, NoReconstructionError
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.io.boxes import load_boxes
 from prago_cli.io.cameras import resolve_cameras
-from prago_cli.io.images import list_images
+from prago_cli.io.images import check_image_file, list_images
 from prago_cli.networks.guard import check_refined, choose_rotations, resolve_networks
 from prago_cli.stages.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
 from prago_cli.stages.rotation_averaging import average_rotations, matches_explained_score
@@ -276,6 +276,8 @@ def _images_with_boxes(images: list[ImageInfo], boxes_by_index: dict[int, ImageB
                 active.append(k)
     if len(active) < 2:
         raise InputError(f"only {len(active)} of {len(images)} images have boxes; prago needs at least 2", path=boxes_path)
+    for k in active:  # a truncated or empty file fails the run now, not after every other image's features
+        check_image_file(images[k].path)
     return boxes, active, left_out
 
 

@@ -298,7 +298,12 @@ def _read_colmap_model(folder: Path) -> dict[str, _FileCamera]:
     for image in reconstruction.images.values():
         camera = reconstruction.cameras[image.camera_id]
         model = camera.model.name
-        where = f"image {show_str(image.name)} (COLMAP camera {image.camera_id})"
+        try:
+            name = image.name
+        except UnicodeDecodeError as err:  # pycolmap hands names over as UTF-8
+            raise InputError(f"image {image.image_id}: its name is not UTF-8 text (invalid byte at offset {err.start})",
+                             path=folder) from None
+        where = f"image {show_str(name)} (COLMAP camera {image.camera_id})"
         if model not in CAMERA_MODELS:
             raise InputError(
                 f"{where} uses camera model {model}, which prago does not support "
@@ -309,7 +314,7 @@ def _read_colmap_model(folder: Path) -> dict[str, _FileCamera]:
         problem = _camera_problem(model, params)
         if problem:
             raise input_error(f"{where}: {problem}", path=folder)
-        by_name[image.name] = _FileCamera(model, params, (int(camera.width), int(camera.height)))
+        by_name[name] = _FileCamera(model, params, (int(camera.width), int(camera.height)))
     return by_name
 
 

@@ -194,8 +194,17 @@ def _decode_quietly(data: bytes) -> tuple[np.ndarray | None, list[str]]:
             bgr = cv2.imdecode(buffer, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         except cv2.error as err:  # e.g. an image larger than OpenCV's pixel limit
             bgr = None
-            captured.append("[ERROR: " + first_line(str(err)).rsplit(" error: ", 1)[-1])
+            captured.append(_opencv_reason(str(err)))
     return bgr, _decoder_lines(captured)
+
+
+def _opencv_reason(message: str) -> str:
+    """The condition of an OpenCV assertion (``pixels <= CV_IO_MAX_IMAGE_PIXELS``), else its first line."""
+    if "CV_IO_MAX_IMAGE_PIXELS" in message:
+        return "OpenCV: the image has more pixels than OpenCV decodes (CV_IO_MAX_IMAGE_PIXELS)"
+    line = next((line.strip() for line in message[:4096].splitlines() if line.strip()), "")
+    condition = line.rsplit(" error: ", 1)[-1].split(") ", 1)[-1].split(" in function", 1)[0]
+    return f"OpenCV: {first_line(condition)}"
 
 
 @contextmanager
@@ -255,10 +264,25 @@ def _is_corruption(line: str) -> bool:
 
 def _decoder_reason(line: str) -> str:
     """A decoder line without its library prefix, bounded."""
-    for prefix in ("libpng error: ", "libpng warning: "):
+    for prefix in ("libpng error: ", "libpng warning: ", "OpenCV: "):
         if line.startswith(prefix):
             line = line[len(prefix):]
     return first_line(line)[:120]
+
+
+def check_image_file(path: Path) -> None:
+    """The cheap checks of :func:`read_image` without decoding: the file reads, is not empty, and (PNG, JPEG) is
+    not truncated. ``prago run`` runs it on every image before feature extraction, so that a damaged file fails
+    the run at once. Raises :class:`~prago_cli.errors.InputError` naming the file."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as err:
+        raise InputError(f"cannot read image: {err.strerror or err}", path=path) from None
+    if not data:
+        raise InputError("image file is empty (0 bytes)", path=path)
+    problem = _structure_problem(data)
+    if problem:
+        raise input_error(f"cannot read image: {problem}", path=path)
 
 
 def _structure_problem(data: bytes) -> str | None:
