@@ -107,9 +107,20 @@ def test_user_params_override_exif_and_default(four_images: list[ImageInfo]) -> 
     assert all(c.source == "user" and c.model == "PINHOLE" for c in cameras)
     assert all(c.params == (150.0, 160.0, 100.0, 50.0) for c in cameras)
     assert [(c.width, c.height) for c in cameras] == [(200, 100), (200, 100), (300, 150), (80, 60)]
-    [warning] = warnings
+    warning, outside = warnings
     assert "different sizes" in warning and "2 images are not 200x100" in warning
     assert "c.jpg (300x150)" in warning and "d.png (80x60)" in warning
+    # (100, 50) is outside the 80 x 60 image, but by less than half its size: a warning, not an error
+    assert "principal point lies outside the image for 1 images" in outside and "d.png" in outside
+
+
+@pytest.mark.parametrize("params", [(150.0, 160.0, 50.0, 100.0 * 10), (150.0, 100.0, 500.0, 50.0), (150.0, 160.0, -150.0, 50.0)])
+def test_a_principal_point_far_outside_the_image_is_an_input_error(four_images: list[ImageInfo], params) -> None:
+    with pytest.raises(InputError) as err:
+        resolve_cameras(four_images[:2], CamerasConfig(camera_model="PINHOLE", camera_params=params))
+    message = str(err.value)
+    assert "--camera-params" in message and "far outside its 200x100 image" in message and "fx, fy, cx, cy" in message
+    assert "\n" not in message
 
 
 def test_user_params_same_size_no_warning(four_images: list[ImageInfo]) -> None:

@@ -103,6 +103,7 @@ def resolve_cameras(images: list[ImageInfo], cfg: CamerasConfig) -> tuple[list[C
             cameras[i] = CameraSpec(model, images[i].width, images[i].height, params, source="user")
         warnings += _size_mismatch_warnings([images[i] for i in remaining])
 
+    warnings += _check_principal_points(images, cameras, cfg)
     fallback_model = _normalise_model(cfg.camera_model or cfg.default_model)
     defaulted = 0
     for i, image in enumerate(images):
@@ -177,6 +178,35 @@ def _check_camera(model: str, params: Sequence[float]) -> None:
     problem = _camera_problem(model, params)
     if problem:
         raise InputError(problem)
+
+
+# A principal point further outside its image than this share of the image's size is a mistake (parameters in
+# the wrong order, intrinsics of another resolution): an input error. One outside the image but within it (a
+# crop of a larger sensor) is only warned about.
+PRINCIPAL_POINT_MAX_OUTSIDE = 0.5
+
+
+def _check_principal_points(images: list[ImageInfo], cameras: dict[int, CameraSpec], cfg: CamerasConfig) -> list[str]:
+    """Given intrinsics (``--camera-params``, a cameras file) whose principal point lies outside the image."""
+    outside: list[str] = []
+    for i, cam in sorted(cameras.items()):
+        names = CAMERA_MODELS[cam.model]
+        if "cx" not in names:  # a single "c" would be unusual; every supported model names cx, cy
+            continue
+        cx, cy = cam.params[names.index("cx")], cam.params[names.index("cy")]
+        w, h = cam.width, cam.height
+        dx = max(-cx, cx - w, 0.0) / max(w, 1)
+        dy = max(-cy, cy - h, 0.0) / max(h, 1)
+        if max(dx, dy) > PRINCIPAL_POINT_MAX_OUTSIDE:
+            from_file = cam.source == "file" and cfg.cameras_file is not None
+            what = (f"the principal point ({cx:g}, {cy:g}) of {show_str(images[i].name)} lies far outside its {w}x{h} image "
+                    f"(parameters in the wrong order? COLMAP's order for {cam.model}: {', '.join(names)})")
+            raise input_error(what, path=cfg.cameras_file) if from_file else input_error(f"--camera-params: {what}")
+        if dx > 0 or dy > 0:
+            outside.append(images[i].name)
+    if outside:
+        return [f"the principal point lies outside the image for {len(outside)} images: {_preview(outside)}"]
+    return []
 
 
 def _centred_params(model: str, focal: float, width: int, height: int) -> tuple[float, ...]:
