@@ -76,7 +76,7 @@ def test_load_config_reads_a_run_record_or_a_bare_config(tmp_path):
     bare = tmp_path / "cfg.json"
     bare.write_text(json.dumps({"seed": 4, "two_view": {"threshold_px": 2.0}}))
     assert load_config(run) == cfg == load_config(bare)
-    for text, words in (("{", "not JSON"), (json.dumps({"format": "prago-run/1", "config": {"x": 1}}), "unknown config section")):
+    for text, words in (("{", "malformed JSON"), ('{"seed": 1, "seed": 2}', "appears twice"), (json.dumps({"format": "prago-run/1", "config": {"x": 1}}), "unknown config section")):
         bad = tmp_path / "bad.json"
         bad.write_text(text)
         with pytest.raises(InputError, match=words) as err:

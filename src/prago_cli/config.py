@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import json
 import math
 import types
 import typing
@@ -190,15 +189,16 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
 def load_config(path: Path) -> RunConfig:
     """The configuration recorded in a ``prago_run.json`` (its ``config``), or a JSON file holding a
     configuration itself. Raises :class:`~prago_cli.errors.InputError` naming the file."""
+    from prago_cli.io.untrusted import parse_json
+
     path = Path(path)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise InputError("config file not found", path=path) from None
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(f"cannot read the config file: {getattr(err, 'strerror', None) or err}", path=path) from None
-    except ValueError as err:
-        raise InputError(f"not JSON: {err}", path=path) from None
+    data = parse_json(text, path, "the config file")  # one line for any JSON failure; duplicated keys refused
     if isinstance(data, dict) and data.get("format") == "prago-run/1":
         data = data.get("config")
     try:
