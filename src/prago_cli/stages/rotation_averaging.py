@@ -62,6 +62,11 @@ class RotationAveragingConfig:
     edges: RotationEdges = RotationEdges.CANDIDATES  # "candidates": every verified pair of the component | "graph": view-graph edges only
 
 
+# Graphs of at least this many cameras solve their normal equations as sparse matrices (SuperLU); smaller ones
+# densely, as every recorded result on 5-30 images was computed (the same math: results agree to round-off).
+SPARSE_MIN_CAMERAS = 64
+
+
 def _laplacian_solve(n: int, edges: np.ndarray, w: np.ndarray, rhs_edge: np.ndarray, ref: int) -> np.ndarray:
     """Solve ``min sum_e w_e |x_j - x_i - r_e|^2`` with ``x_ref = 0``; edges (E, 2), r (E, 3) -> x (n, 3)."""
     i, j = edges[:, 0], edges[:, 1]
@@ -78,6 +83,25 @@ def _laplacian_solve(n: int, edges: np.ndarray, w: np.ndarray, rhs_edge: np.ndar
     Lr = L[np.ix_(keep, keep)] + 1e-12 * np.eye(n - 1)
     x[keep] = np.linalg.solve(Lr, b[keep])
     return x
+
+
+def _laplacian_solver(n: int, edges: np.ndarray, ref: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``solve(w, r)`` of :func:`_laplacian_solve` for one graph: dense under ``SPARSE_MIN_CAMERAS`` cameras, else a
+    sparse Laplacian whose pattern is built once (:class:`~prago_cli.geometry.laplacian.SparseLaplacian`)."""
+    if n < SPARSE_MIN_CAMERAS:
+        return lambda w, rhs_edge: _laplacian_solve(n, edges, w, rhs_edge, ref)
+    from prago_cli.geometry.laplacian import SparseLaplacian
+
+    lap = SparseLaplacian(n, edges, ref)
+    i, j = edges[:, 0], edges[:, 1]
+
+    def solve(w: np.ndarray, rhs_edge: np.ndarray) -> np.ndarray:
+        b = np.zeros((n, 3))
+        np.add.at(b, j, w[:, None] * rhs_edge)
+        np.add.at(b, i, -w[:, None] * rhs_edge)
+        return lap.solve(w, b, ridge=1e-12)
+
+    return solve
 
 
 def spanning_tree_init(n: int, edges: np.ndarray, rel: np.ndarray, weights: np.ndarray, root: int) -> np.ndarray:
@@ -135,13 +159,14 @@ def irls_rotation_averaging(
         R = spanning_tree_init(n, edges, rel, w_tree, ref)
     else:
         R = np.array(init, dtype=np.float64)
+    solve = _laplacian_solver(n, edges, ref)
     # L1: each outer step reweights the linearised problem towards least absolute deviations
     for _ in range(cfg.l1_iters):
         omega = residuals(R, edges, rel)
         delta = np.zeros((n, 3))
         for _ in range(L1_INNER_ITERS):
             r = np.linalg.norm(omega - (delta[edges[:, 1]] - delta[edges[:, 0]]), axis=1)
-            delta = _laplacian_solve(n, edges, w_edge / np.maximum(r, L1_RESIDUAL_FLOOR_RAD), omega, ref)
+            delta = solve(w_edge / np.maximum(r, L1_RESIDUAL_FLOOR_RAD), omega)
         R = R @ so3_exp(delta)
         if np.abs(delta).max() < cfg.tol_rad:
             break
@@ -150,7 +175,7 @@ def irls_rotation_averaging(
         omega = residuals(R, edges, rel)
         e2 = (omega**2).sum(1)
         w = w_edge * s2 / (e2 + s2) ** 2 * s2  # Geman-McClure weight, scaled to 1 at e = 0
-        delta = _laplacian_solve(n, edges, w, omega, ref)
+        delta = solve(w, omega)
         R = R @ so3_exp(delta)
         if np.abs(delta).max() < cfg.tol_rad:
             break

@@ -24,6 +24,10 @@ import numpy as np
 from prago_cli.types import CameraSpec, ImageFeatures, PairGeometry
 
 
+# Graphs of at least this many cameras are solved with sparse matrices; smaller ones densely, as every recorded
+# result on 5-30 images was computed (the same math: the two agree to round-off).
+SPARSE_MIN_CAMERAS = 64
+
 # LUD start: the squared residual is smoothed by this before the inverse square root of its weight
 LUD_SMOOTHING = 1e-6
 # BATA's centre solve: a ridge of this times the mean diagonal keeps a graph with a loose camera solvable
@@ -56,6 +60,37 @@ def _incidence(n: int, edges: np.ndarray) -> np.ndarray:
     return A
 
 
+def _lud_init_sparse(n: int, edges: np.ndarray, v: np.ndarray, iters: int) -> np.ndarray:
+    """:func:`_lud_init` with sparse matrices: the same constrained least squares, built in time linear in the
+    edges and solved by SuperLU (the dense form costs the cube of cameras + edges)."""
+    from scipy.sparse import bmat, coo_matrix, csr_matrix, diags
+    from scipy.sparse.linalg import splu
+
+    E = len(edges)
+    e3 = np.arange(3 * E)
+    axis = np.tile(np.arange(3), E)
+    rows = np.r_[e3, e3]
+    cols = np.r_[3 * np.repeat(edges[:, 0], 3) + axis, 3 * np.repeat(edges[:, 1], 3) + axis]
+    vals = np.r_[np.ones(3 * E), -np.ones(3 * E)]
+    A = coo_matrix((vals, (rows, cols)), shape=(3 * E, 3 * n)).tocsr()
+    V = coo_matrix((-v.reshape(-1), (e3, np.repeat(np.arange(E), 3))), shape=(3 * E, E)).tocsr()
+    M = bmat([[A, V]], format="csr")  # residual = M @ [c; s]
+    Cs = np.r_[np.asarray(A.T @ v.reshape(-1)).ravel(), np.zeros(E)]  # sum_e v_e . (c_i - c_j)
+    Cc = np.hstack([np.tile(np.eye(3), (1, n)), np.zeros((3, E))])
+    C = csr_matrix(np.vstack([Cs[None], Cc]))
+    d = np.r_[float(E), 0.0, 0.0, 0.0]
+    w = np.ones(E)
+    nv = M.shape[1]
+    x = np.zeros(nv)
+    for _ in range(max(1, iters)):
+        H = (M.T @ diags(np.repeat(w, 3)) @ M) + 1e-12 * diags(np.ones(nv))
+        K = bmat([[2 * H, C.T], [C, None]], format="csc")
+        x = splu(K).solve(np.r_[np.zeros(nv), d])[:nv]
+        r = np.linalg.norm((M @ x).reshape(E, 3), axis=1)
+        w = 1.0 / np.sqrt(r**2 + LUD_SMOOTHING)
+    return x[: 3 * n].reshape(n, 3)
+
+
 def _lud_init(n: int, edges: np.ndarray, v: np.ndarray, iters: int) -> np.ndarray:
     """LUD-style start, solved jointly in centres and scales.
 
@@ -86,6 +121,18 @@ def _lud_init(n: int, edges: np.ndarray, v: np.ndarray, iters: int) -> np.ndarra
         r = np.linalg.norm((M @ x).reshape(E, 3), axis=1)
         w = 1.0 / np.sqrt(r**2 + LUD_SMOOTHING)
     return x[: 3 * n].reshape(n, 3)
+
+
+def _centre_solve_sparse(lap, weights: np.ndarray, edge_rhs: np.ndarray, edges: np.ndarray, n: int) -> np.ndarray:
+    """BATA's centre update with the sparse Laplacian ``B^T diag(weights) B`` (plus the ridge) of the graph's
+    fixed pattern (:class:`~prago_cli.geometry.laplacian.SparseLaplacian`), 3 right-hand sides ``B^T edge_rhs``."""
+    b = np.zeros((n, 3))
+    np.add.at(b, edges[:, 0], edge_rhs)
+    np.add.at(b, edges[:, 1], -edge_rhs)
+    trace = 2.0 * float(np.sum(weights))  # the full Laplacian's; the reduced one differs by one node's degree
+    degree_ref = float(np.sum(weights[(edges[:, 0] == lap.ref) | (edges[:, 1] == lap.ref)]))
+    ridge = BATA_RIDGE * max((trace - degree_ref) / (n - 1), 1e-12)
+    return lap.solve(weights, b, ridge=ridge)
 
 
 def bata_residuals(centres: np.ndarray, edges: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -124,16 +171,23 @@ def average_translations(
         i, j = edges[0]
         c[i], c[j] = 0.5 * v[0], -0.5 * v[0]
         return c
-    c = _lud_init(n, edges, v, cfg.init_iters)
+    sparse = n >= SPARSE_MIN_CAMERAS
+    c = (_lud_init_sparse if sparse else _lud_init)(n, edges, v, cfg.init_iters)
     E = len(edges)
     ref = int(np.argmax(np.bincount(edges.reshape(-1), minlength=n)))
     keep = np.arange(n) != ref  # gauge: the best-connected camera at the origin (recentred at the end)
     c = c - c[ref]
     ei, ej = edges[:, 0], edges[:, 1]
-    B = np.zeros((E, n))  # incidence: (B c)_e = c_i - c_j
-    B[np.arange(E), ei] = 1.0
-    B[np.arange(E), ej] = -1.0
-    Bk = B[:, keep]
+    if sparse:
+        from prago_cli.geometry.laplacian import SparseLaplacian
+
+        lap = SparseLaplacian(n, edges, ref)
+        Bk = None
+    else:
+        B = np.zeros((E, n))  # incidence: (B c)_e = c_i - c_j
+        B[np.arange(E), ei] = 1.0
+        B[np.arange(E), ej] = -1.0
+        Bk = B[:, keep]
     w_edge = np.ones(E)
     if weights is not None and cfg.weight_by_support:
         w_edge = np.asarray(weights, float) / np.mean(weights)
@@ -148,10 +202,13 @@ def average_translations(
             d = np.where(dot > 0, dot / np.maximum((diff**2).sum(1), 1e-300), 0.0)
             # residual_e = d_e (c_i - c_j) - v_e: the normal equations are a Laplacian with weights
             # w_e d_e^2, the same for each axis, and right-hand sides B^T (w_e d_e v_e)
+            c = np.zeros((n, 3))
+            if sparse:
+                c = _centre_solve_sparse(lap, w * d * d, (w * d)[:, None] * v, edges, n)
+                continue
             Lr = Bk.T @ ((w * d * d)[:, None] * Bk)
             Lr += BATA_RIDGE * max(float(np.trace(Lr)) / (n - 1), 1e-12) * eye
             rhs = Bk.T @ ((w * d)[:, None] * v)
-            c = np.zeros((n, 3))
             try:
                 c[keep] = np.linalg.solve(Lr, rhs)
             except np.linalg.LinAlgError:

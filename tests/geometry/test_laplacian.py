@@ -1,0 +1,59 @@
+"""The fixed-pattern sparse Laplacian and the sparse averaging paths it serves (large graphs)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from prago_cli.geometry.laplacian import SparseLaplacian
+
+
+def _dense(n, edges, w, ref, ridge):
+    L = np.zeros((n, n))
+    for (a, b), x in zip(edges, w):
+        L[a, a] += x
+        L[b, b] += x
+        L[a, b] -= x
+        L[b, a] -= x
+    keep = np.arange(n) != ref
+    return L[np.ix_(keep, keep)] + ridge * np.eye(n - 1)
+
+
+def test_matrix_and_solve_equal_the_dense_laplacian():
+    rng = np.random.default_rng(0)
+    n = 40
+    edges = np.array(sorted({(min(a, b), max(a, b)) for a, b in rng.integers(0, n, (150, 2)) if a != b} | {(k, k + 1) for k in range(n - 1)}))
+    lap = SparseLaplacian(n, edges, ref=5)
+    for _ in range(3):  # new weights on the same pattern
+        w = rng.uniform(0.1, 2.0, len(edges))
+        np.testing.assert_allclose(lap.matrix(w, 1e-3).toarray(), _dense(n, edges, w, 5, 1e-3), atol=1e-12)
+        rhs = rng.normal(size=(n, 3))
+        x = lap.solve(w, rhs, ridge=1e-9)
+        keep = np.arange(n) != 5
+        np.testing.assert_allclose(x[keep], np.linalg.solve(_dense(n, edges, w, 5, 1e-9), rhs[keep]), atol=1e-9)
+        assert np.all(x[5] == 0)
+
+
+def test_sparse_averaging_equals_the_dense_one(monkeypatch):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from bench_averaging_scale import synthetic_graph
+
+    import prago_cli.stages.rotation_averaging as ra
+    import prago_cli.stages.translation_averaging as ta
+
+    n = 80
+    assert n >= ra.SPARSE_MIN_CAMERAS and n >= ta.SPARSE_MIN_CAMERAS
+    R, c, edges, R_rel, t_rel, w = synthetic_graph(n, 8, 0.05, 3)
+    cfg = ra.RotationAveragingConfig(method="irls", num_hypotheses=2)
+
+    def both():
+        Rs = ra.average_rotations(n, edges, R_rel, w, cfg)
+        return Rs, ta.average_translations(n, edges, ta.edge_directions(Rs, edges, t_rel), w)
+
+    R_sparse, c_sparse = both()
+    monkeypatch.setattr(ra, "SPARSE_MIN_CAMERAS", 10**9)
+    monkeypatch.setattr(ta, "SPARSE_MIN_CAMERAS", 10**9)
+    R_dense, c_dense = both()
+    assert np.abs(R_sparse - R_dense).max() < 1e-9 and np.abs(c_sparse - c_dense).max() < 1e-8
