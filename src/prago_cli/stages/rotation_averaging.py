@@ -106,14 +106,17 @@ def _laplacian_solver(n: int, edges: np.ndarray, ref: int) -> Callable[[np.ndarr
 
 def spanning_tree_init(n: int, edges: np.ndarray, rel: np.ndarray, weights: np.ndarray, root: int) -> np.ndarray:
     """Chain relative rotations along the maximum-weight spanning tree from ``root`` (R_root = I)."""
-    W = np.zeros((n, n))
     # minimum spanning tree of (max - w + 1) is a maximum spanning tree of w (all entries stay > 0)
     cost = weights.max() - weights + 1.0
-    for (a, b), c in zip(edges, cost):
-        if W[a, b] == 0 or c < W[a, b]:
-            W[a, b] = W[b, a] = c
-    tree = minimum_spanning_tree(W).toarray()
-    tree = np.maximum(tree, tree.T) > 0
+    if n >= SPARSE_MIN_CAMERAS:
+        tree = _sparse_tree(n, edges, cost)
+    else:
+        W = np.zeros((n, n))
+        for (a, b), c in zip(edges, cost):
+            if W[a, b] == 0 or c < W[a, b]:
+                W[a, b] = W[b, a] = c
+        tree = minimum_spanning_tree(W).toarray()
+        tree = np.maximum(tree, tree.T) > 0
     order, pred = breadth_first_order(tree, root, directed=False, return_predecessors=True)
     lookup = {(int(a), int(b)): k for k, (a, b) in enumerate(edges)}
     R = np.tile(np.eye(3), (n, 1, 1))
@@ -124,6 +127,20 @@ def spanning_tree_init(n: int, edges: np.ndarray, rel: np.ndarray, weights: np.n
         else:  # edge stored as (v, u): R_u = R_vu R_v
             R[v] = rel[lookup[(int(v), u)]].T @ R[u]
     return R
+
+
+def _sparse_tree(n: int, edges: np.ndarray, cost: np.ndarray):
+    """The minimum spanning tree of ``edges`` with ``cost`` (the cheapest of duplicated pairs), as a sparse
+    symmetric matrix: linear in the edges where the dense form costs n^2."""
+    from scipy.sparse import coo_matrix
+
+    a, b = np.minimum(edges[:, 0], edges[:, 1]), np.maximum(edges[:, 0], edges[:, 1])
+    order = np.lexsort((cost, b, a))
+    a, b, c = a[order], b[order], cost[order]
+    first = np.r_[True, (a[1:] != a[:-1]) | (b[1:] != b[:-1])]  # the cheapest copy of each pair
+    W = coo_matrix((c[first], (a[first], b[first])), shape=(n, n)).tocsr()
+    tree = minimum_spanning_tree(W)
+    return (tree + tree.T).tocsr()
 
 
 def residuals(R: np.ndarray, edges: np.ndarray, rel: np.ndarray) -> np.ndarray:
