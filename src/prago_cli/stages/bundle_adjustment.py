@@ -81,6 +81,9 @@ def _options(cfg: BundleAdjustConfig, refine_intrinsics: bool, robust: bool):
     opts.refine_principal_point = False
     opts.print_summary = False
     opts.ceres.solver_options.max_num_iterations = int(cfg.max_iterations)
+    # one solver thread: with several, Ceres sums residual blocks in a varying order and two runs of the same
+    # input differed in the last bits (measured: fountain subset g006, poses 4e-16, points3D.bin not equal)
+    opts.ceres.solver_options.num_threads = 1
     if robust:
         opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
         opts.ceres.loss_function_scale = 1.0
