@@ -191,11 +191,28 @@ def test_sigkill_at_random_moments_never_loses_the_output(old_output, tmp_path):
             assert kind == "bin"
 
 
+def _wait_for_library(pid: int, name: str, timeout: float = 60.0) -> None:
+    """Until the process has mapped the shared library ``name`` (it got that far in its imports)."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            if name in Path(f"/proc/{pid}/maps").read_text():
+                return
+        except OSError:
+            return
+        time.sleep(0.02)
+
+
+@pytest.mark.parametrize("moment", ["early", "after_pycolmap"])
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, EXIT_SIGINT), (signal.SIGTERM, EXIT_SIGTERM)])
-def test_sigint_and_sigterm_end_with_their_code_one_line_and_no_child(sig, code, old_output, tmp_path):
+def test_sigint_and_sigterm_end_with_their_code_one_line_and_no_child(sig, code, moment, old_output, tmp_path):
     out = _copy_old(old_output, tmp_path)
     proc = _fresh([*RUN, "-o", out, "--overwrite", "-q"])
-    time.sleep(1.5)
+    if moment == "early":
+        time.sleep(0.8)
+    else:  # pycolmap's glog installs its own SIGTERM handler when imported: the run must still end as documented
+        _wait_for_library(proc.pid, "pycolmap/_core")
+        time.sleep(0.5)
     children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)

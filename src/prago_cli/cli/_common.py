@@ -59,7 +59,10 @@ class Terminated(BaseException):
 
 def handle_signals() -> None:
     """SIGTERM ends the command as Ctrl-C does: unwinding (temporary output removed, the networks' worker
-    stopped) to one line and exit code 143 (:func:`interrupted`)."""
+    stopped) to one line and exit code 143 (:func:`interrupted`).
+
+    Call it again once pycolmap is imported: its glog installs a C-level SIGTERM handler at import that prints
+    a stack trace and kills the process (measured: exit -15 and 40 lines of trace)."""
     import signal
 
     def _terminate(signum, frame):

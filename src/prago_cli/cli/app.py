@@ -93,6 +93,7 @@ def run_cmd(images: Path, boxes: Path, output: Path, database, output_format, co
         if loader is None:
             loader = _start_loading(cfg.networks.refine, cfg.rotation.method, cfg.networks.weights_dir)
         silence_colmap(verbose)
+        handle_signals()  # again: importing pycolmap installed glog's SIGTERM handler, which aborts with a stack trace
         if plot is not None:
             require_plotting(plot)
         summary = _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot, loader, stale)
