@@ -930,40 +930,19 @@ def rotations_for_subset(S: dict, sd: SetData) -> tuple[dict, np.ndarray]:
 
 
 def translation_inputs(S: dict, R_abs: np.ndarray) -> dict:
-    """The pipeline's translation stage up to BATA, through the package's own functions: every pair's direction
-    re-estimated with the rotations fixed (``reestimate_directions``), the view-graph fallbacks, the inliers as
-    tracks (what ``position_cameras`` gives BATA and the positioner)."""
-    from prago_cli.stages.translation_averaging import edge_directions, reestimate_directions
-    from prago_cli.stages.triangulation import build_tracks
+    """The pipeline's translation stage up to BATA, through the package's own functions (``direction_edges``:
+    every pair's direction re-estimated with the rotations fixed, the view-graph fallbacks; ``point_tracks``:
+    the inliers as tracks, the bearings), exactly what ``position_cameras`` gives BATA and the positioner."""
+    from prago_cli.stages.translation_averaging import direction_edges, point_tracks
     from prago_cli.stages.two_view import TwoViewConfig
-    from prago_cli.stages.view_graph import UnionFind, ViewGraphConfig
+    from prago_cli.stages.view_graph import ViewGraphConfig
 
-    tv, vg = TwoViewConfig(), ViewGraphConfig()
-    comp, nrm, pairs = S["comp"], S["normalised"], S["pairs"]
-    n = len(comp)
-    local = {g: k for k, g in enumerate(comp)}
-    attach = set(S["graph"].attach_edges)
-    t_pairs, t_dirs, t_w, t_inliers = reestimate_directions(comp, R_abs, S["matches"], nrm, S["cameras"], attach, tv, vg.attach_min_inliers, 0)
-    sets = UnionFind(n)
-    for a, b in t_pairs:
-        sets.union(a, b)
-    for e in S["graph_edges"]:
-        a, b = local[e[0]], local[e[1]]
-        if sets.union(a, b):
-            t_pairs.append((a, b))
-            t_dirs.append(pairs[e].cam2_from_cam1.t)
-            t_w.append(float(pairs[e].num_inliers))
-    t_idx = np.array(t_pairs, dtype=np.int64).reshape(-1, 2)
-    t_dirs = np.array(t_dirs).reshape(-1, 3)
-    v = edge_directions(R_abs, t_idx, t_dirs)
-    cand_tracks, _ = build_tracks([len(f) for f in S["features"]], t_inliers)
-    local_tracks = [np.stack([[local[int(a)] for a in t[:, 0]], t[:, 1]], 1) for t in cand_tracks]
-    bearings = []
-    for g in comp:
-        x = np.c_[nrm[g], np.ones(len(nrm[g]))]
-        bearings.append(x / np.linalg.norm(x, axis=1, keepdims=True))
-    return {"t_idx": t_idx, "t_dirs": t_dirs, "t_w": np.array(t_w), "v": v, "t_inliers": t_inliers,
-            "tracks": local_tracks, "bearings": bearings}
+    comp, nrm = S["comp"], S["normalised"]
+    t_idx, v, t_w, t_inliers = direction_edges(comp, R_abs, S["graph_edges"], set(S["graph"].attach_edges), S["pairs"], S["matches"],
+                                               nrm, S["cameras"], TwoViewConfig(), ViewGraphConfig().attach_min_inliers, 0)
+    tracks, bearings = point_tracks(comp, t_inliers, S["features"], nrm)
+    t_dirs = np.einsum("eij,ej->ei", R_abs[t_idx[:, 1]], v)  # back in camera j's axes: cam_j_from_cam_i directions
+    return {"t_idx": t_idx, "t_dirs": t_dirs, "t_w": t_w, "v": v, "t_inliers": t_inliers, "tracks": tracks, "bearings": bearings}
 
 
 def _glomap_positions(S: dict, R_abs: np.ndarray, T: dict, start: np.ndarray | None, **options) -> tuple[np.ndarray | None, float, float]:

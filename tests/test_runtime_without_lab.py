@@ -31,7 +31,7 @@ def test_prago_run_works_with_the_lab_unimportable(tmp_path):
         "import sys\n"
         "from prago_cli.cli import main\n"
         "try:\n"
-        f"    main([*sys.argv[1:]], standalone_mode=False)\n"
+        "    main([*sys.argv[1:]], standalone_mode=False)\n"
         "finally:\n"
         "    print('LAB_IMPORTED' if any(m.startswith('prago_cli.lab') for m in sys.modules) else 'NO_LAB', file=sys.stderr)\n"
     )

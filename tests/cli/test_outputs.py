@@ -79,19 +79,10 @@ def test_impossible_outputs_fail_before_any_work(case, tmp_path, monkeypatch):
     assert line.startswith("error:") and "feature extraction" not in res.stderr
 
 
-def test_commit_exchanges_old_and_new(tmp_path):
-    out, new = tmp_path / "out", tmp_path / ".out.tmp-1"
-    out.mkdir()
-    (out / "old.txt").write_text("old")
-    new.mkdir()
-    (new / "new.txt").write_text("new")
-    commit_output_dir(new, out)
-    assert [p.name for p in out.iterdir()] == ["new.txt"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
-
-
-def test_commit_without_exchange_renames_aside(tmp_path, monkeypatch):
-    monkeypatch.setattr(colmap_model, "_exchange", lambda a, b: False)
+@pytest.mark.parametrize("exchange", [True, False], ids=["exchange", "rename_aside"])
+def test_commit_replaces_old_with_new_and_leaves_nothing(exchange, tmp_path, monkeypatch):
+    if not exchange:  # a system or file system without renameat2's exchange
+        monkeypatch.setattr(colmap_model, "_exchange", lambda a, b: False)
     out, new = tmp_path / "out", tmp_path / ".out.tmp-1"
     out.mkdir()
     (out / "old.txt").write_text("old")

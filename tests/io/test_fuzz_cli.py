@@ -148,8 +148,8 @@ IMAGE_CASES = {
 
 @pytest.fixture()
 def example_copy(tmp_path: Path) -> Path:
-    """The first three example images (the first one gets damaged) and the whole boxes file: the run then
-    extracts the features of two good images besides failing on the damaged one (fast)."""
+    """The first three example images (the first one gets damaged) and the whole boxes file: the run fails on
+    the damaged one before any feature extraction (fast)."""
     dst = tmp_path / "ex"
     (dst / "images").mkdir(parents=True)
     for path in sorted((EXAMPLE / "images").glob("*.png"))[:3]:

@@ -49,6 +49,23 @@ def example_images() -> list[ImageInfo]:
     return list_images(EXAMPLE / "images")
 
 
+def _try_read(read, path: Path, label: str, counts: Counter, failures: list[str]) -> None:
+    """Run one reader on one input and count how it ended; anything but a load or a clean one-line
+    :class:`InputError` naming ``path`` is recorded in ``failures``."""
+    try:
+        read()
+    except InputError as err:
+        counts["InputError"] += 1
+        problems = message_problems(err, path)
+        if problems:
+            failures.append(f"{label}: message {', '.join(problems)}: {str(err)[:200]!r}")
+    except Exception as err:  # noqa: BLE001 - the point of the test
+        counts[type(err).__name__] += 1
+        failures.append(f"{label}: {type(err).__name__}: {str(err)[:200]}")
+    else:
+        counts["loaded"] += 1
+
+
 def _report(failures: list[str], counts: Counter) -> str:
     shown = "\n".join(failures[:15])
     return f"{len(failures)} of {sum(counts.values())} inputs misbehaved ({dict(counts)}):\n{shown}"
@@ -207,18 +224,7 @@ def test_fuzzed_cameras_files(tmp_path: Path, example_images) -> None:
             data, label = dump(doc).encode(), ", ".join(ops)
         path = tmp_path / f"cameras_{k:03d}.json"
         path.write_bytes(data)
-        try:
-            resolve_cameras(example_images, CamerasConfig(cameras_file=path))
-        except InputError as err:
-            counts["InputError"] += 1
-            problems = message_problems(err, path)
-            if problems:
-                failures.append(f"{k} {label}: message {', '.join(problems)}: {str(err)[:200]!r}")
-        except Exception as err:  # noqa: BLE001
-            counts[type(err).__name__] += 1
-            failures.append(f"{k} {label}: {type(err).__name__}: {str(err)[:200]}")
-        else:
-            counts["loaded"] += 1
+        _try_read(lambda: resolve_cameras(example_images, CamerasConfig(cameras_file=path)), path, f"{k} {label}", counts, failures)
     assert not failures, _report(failures, counts)
     assert counts["InputError"] > 150 and counts["loaded"] > 20
 
@@ -296,18 +302,7 @@ def test_fuzzed_posernet_files(tmp_path: Path) -> None:
             data, label = text.encode(), ", ".join(ops)
         path = tmp_path / f"graphs_{k:03d}.json"
         path.write_bytes(data)
-        try:
-            list(iter_posernet_json(path))
-        except InputError as err:
-            counts["InputError"] += 1
-            problems = message_problems(err, path)
-            if problems:
-                failures.append(f"{k} {label}: message {', '.join(problems)}: {str(err)[:200]!r}")
-        except Exception as err:  # noqa: BLE001
-            counts[type(err).__name__] += 1
-            failures.append(f"{k} {label}: {type(err).__name__}: {str(err)[:200]}")
-        else:
-            counts["loaded"] += 1
+        _try_read(lambda: list(iter_posernet_json(path)), path, f"{k} {label}", counts, failures)
     assert not failures, _report(failures, counts)
     assert counts["InputError"] > 100 and counts["loaded"] > 20
 
@@ -355,19 +350,7 @@ def test_fuzzed_colmap_models_as_ground_truth_and_as_cameras_file(tmp_path: Path
         data, label = mutate_bytes(target.read_bytes(), rng)
         target.write_bytes(data)
         for reader, read in readers.items():
-            try:
-                read(model)
-            except InputError as err:
-                counts["InputError"] += 1
-                problems = message_problems(err, model)
-                if problems:
-                    failures.append(f"{k} {reader} {target.name} {label}: message {', '.join(problems)}: "
-                                    f"{str(err)[:200]!r}")
-            except Exception as err:  # noqa: BLE001
-                counts[type(err).__name__] += 1
-                failures.append(f"{k} {reader} {target.name} {label}: {type(err).__name__}: {str(err)[:200]}")
-            else:
-                counts["loaded"] += 1
+            _try_read(lambda: read(model), model, f"{k} {reader} {target.name} {label}", counts, failures)
     assert not failures, _report(failures, counts)
     assert counts["InputError"] >= 20
 

@@ -13,6 +13,7 @@ parameters prago used.
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import shutil
@@ -134,7 +135,7 @@ def remove_stale_temporaries(out: Path) -> list[str]:
     if not parent.is_dir():
         return removed
     for kind in _TMP_KINDS:
-        for path in parent.glob(f".{glob_escape(out.name)}.{kind}-*"):
+        for path in parent.glob(f".{glob.escape(out.name)}.{kind}-*"):
             pid = _owner_pid(path.name.rsplit(f".{kind}-", 1)[-1])
             if pid is None or pid == os.getpid() or _alive(pid):
                 continue
@@ -142,12 +143,6 @@ def remove_stale_temporaries(out: Path) -> list[str]:
             if not path.exists():
                 removed.append(str(path))
     return removed
-
-
-def glob_escape(name: str) -> str:
-    import glob
-
-    return glob.escape(name)
 
 
 def _owner_pid(suffix: str) -> int | None:

@@ -164,16 +164,7 @@ def _decode_bgr(path: Path) -> np.ndarray:
     InputError (one line, naming the file) when the file is empty, unreadable, truncated (see
     :func:`_structure_problem`), or when the decoder fails or reports damaged data.
     """
-    try:
-        data = path.read_bytes()
-    except OSError as err:
-        raise InputError(f"cannot read image: {err.strerror or err}", path=path) from None
-    if not data:
-        raise InputError("image file is empty (0 bytes)", path=path)
-    problem = _structure_problem(data)
-    if problem:
-        raise input_error(f"cannot read image: {problem}", path=path)
-    bgr, decoder_lines = _decode_quietly(data)
+    bgr, decoder_lines = _decode_quietly(check_image_file(path))
     damage = next((line for line in decoder_lines if _is_corruption(line)), None)
     if bgr is None:
         reason = damage or next(iter(decoder_lines), None)
@@ -270,10 +261,10 @@ def _decoder_reason(line: str) -> str:
     return first_line(line)[:120]
 
 
-def check_image_file(path: Path) -> None:
-    """The cheap checks of :func:`read_image` without decoding: the file reads, is not empty, and (PNG, JPEG) is
-    not truncated. ``prago run`` runs it on every image before feature extraction, so that a damaged file fails
-    the run at once. Raises :class:`~prago_cli.errors.InputError` naming the file."""
+def check_image_file(path: Path) -> bytes:
+    """The cheap checks of :func:`read_image` before decoding: the file reads, is not empty, and (PNG, JPEG) is
+    not truncated; returns its bytes. ``prago run`` runs it on every image before feature extraction, so that a
+    damaged file fails the run at once. Raises :class:`~prago_cli.errors.InputError` naming the file."""
     try:
         data = Path(path).read_bytes()
     except OSError as err:
@@ -283,6 +274,7 @@ def check_image_file(path: Path) -> None:
     problem = _structure_problem(data)
     if problem:
         raise input_error(f"cannot read image: {problem}", path=path)
+    return data
 
 
 def _structure_problem(data: bytes) -> str | None:

@@ -123,16 +123,45 @@ def _lud_init(n: int, edges: np.ndarray, v: np.ndarray, iters: int) -> np.ndarra
     return x[: 3 * n].reshape(n, 3)
 
 
-def _centre_solve_sparse(lap, weights: np.ndarray, edge_rhs: np.ndarray, edges: np.ndarray, n: int) -> np.ndarray:
-    """BATA's centre update with the sparse Laplacian ``B^T diag(weights) B`` (plus the ridge) of the graph's
-    fixed pattern (:class:`~prago_cli.geometry.laplacian.SparseLaplacian`), 3 right-hand sides ``B^T edge_rhs``."""
-    b = np.zeros((n, 3))
-    np.add.at(b, edges[:, 0], edge_rhs)
-    np.add.at(b, edges[:, 1], -edge_rhs)
-    trace = 2.0 * float(np.sum(weights))  # the full Laplacian's; the reduced one differs by one node's degree
-    degree_ref = float(np.sum(weights[(edges[:, 0] == lap.ref) | (edges[:, 1] == lap.ref)]))
-    ridge = BATA_RIDGE * max((trace - degree_ref) / (n - 1), 1e-12)
-    return lap.solve(weights, b, ridge=ridge)
+def _centre_solver(n: int, edges: np.ndarray, ref: int, sparse: bool):
+    """``solve(weights, edge_rhs)``: BATA's centre update, the (n, 3) centres (``ref`` at the origin) minimising
+    ``sum_e weights_e |c_i - c_j - edge_rhs_e / weights_e|^2`` through the Laplacian ``B^T diag(weights) B`` plus
+    a ridge of ``BATA_RIDGE`` times its mean diagonal. Dense, or with the graph's fixed sparse pattern
+    (:class:`~prago_cli.geometry.laplacian.SparseLaplacian`)."""
+    E = len(edges)
+    keep = np.arange(n) != ref
+    if sparse:
+        from prago_cli.geometry.laplacian import SparseLaplacian
+
+        lap = SparseLaplacian(n, edges, ref)
+        touches_ref = (edges[:, 0] == ref) | (edges[:, 1] == ref)
+
+        def solve_sparse(weights: np.ndarray, edge_rhs: np.ndarray) -> np.ndarray:
+            b = np.zeros((n, 3))
+            np.add.at(b, edges[:, 0], edge_rhs)
+            np.add.at(b, edges[:, 1], -edge_rhs)
+            trace = 2.0 * float(np.sum(weights)) - float(np.sum(weights[touches_ref]))  # of the reduced Laplacian
+            return lap.solve(weights, b, ridge=BATA_RIDGE * max(trace / (n - 1), 1e-12))
+
+        return solve_sparse
+    B = np.zeros((E, n))  # incidence: (B c)_e = c_i - c_j
+    B[np.arange(E), edges[:, 0]] = 1.0
+    B[np.arange(E), edges[:, 1]] = -1.0
+    Bk = B[:, keep]
+    eye = np.eye(n - 1)
+
+    def solve_dense(weights: np.ndarray, edge_rhs: np.ndarray) -> np.ndarray:
+        Lr = Bk.T @ (weights[:, None] * Bk)
+        Lr += BATA_RIDGE * max(float(np.trace(Lr)) / (n - 1), 1e-12) * eye
+        rhs = Bk.T @ edge_rhs
+        c = np.zeros((n, 3))
+        try:
+            c[keep] = np.linalg.solve(Lr, rhs)
+        except np.linalg.LinAlgError:
+            c[keep] = np.linalg.lstsq(Lr, rhs, rcond=None)[0]
+        return c
+
+    return solve_dense
 
 
 def bata_residuals(centres: np.ndarray, edges: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -174,24 +203,13 @@ def average_translations(
     sparse = n >= SPARSE_MIN_CAMERAS
     c = (_lud_init_sparse if sparse else _lud_init)(n, edges, v, cfg.init_iters)
     E = len(edges)
-    ref = int(np.argmax(np.bincount(edges.reshape(-1), minlength=n)))
-    keep = np.arange(n) != ref  # gauge: the best-connected camera at the origin (recentred at the end)
-    c = c - c[ref]
+    ref = int(np.argmax(np.bincount(edges.reshape(-1), minlength=n)))  # gauge: the best-connected camera
+    c = c - c[ref]  # at the origin (recentred at the end)
     ei, ej = edges[:, 0], edges[:, 1]
-    if sparse:
-        from prago_cli.geometry.laplacian import SparseLaplacian
-
-        lap = SparseLaplacian(n, edges, ref)
-        Bk = None
-    else:
-        B = np.zeros((E, n))  # incidence: (B c)_e = c_i - c_j
-        B[np.arange(E), ei] = 1.0
-        B[np.arange(E), ej] = -1.0
-        Bk = B[:, keep]
+    solve = _centre_solver(n, edges, ref, sparse)
     w_edge = np.ones(E)
     if weights is not None and cfg.weight_by_support:
         w_edge = np.asarray(weights, float) / np.mean(weights)
-    eye = np.eye(n - 1)
     for _ in range(cfg.outer_iters):
         r = bata_residuals(c, edges, v)
         w = w_edge * np.where(r <= cfg.robust_threshold, 1.0, cfg.robust_threshold / np.maximum(r, 1e-12))
@@ -202,17 +220,7 @@ def average_translations(
             d = np.where(dot > 0, dot / np.maximum((diff**2).sum(1), 1e-300), 0.0)
             # residual_e = d_e (c_i - c_j) - v_e: the normal equations are a Laplacian with weights
             # w_e d_e^2, the same for each axis, and right-hand sides B^T (w_e d_e v_e)
-            c = np.zeros((n, 3))
-            if sparse:
-                c = _centre_solve_sparse(lap, w * d * d, (w * d)[:, None] * v, edges, n)
-                continue
-            Lr = Bk.T @ ((w * d * d)[:, None] * Bk)
-            Lr += BATA_RIDGE * max(float(np.trace(Lr)) / (n - 1), 1e-12) * eye
-            rhs = Bk.T @ ((w * d)[:, None] * v)
-            try:
-                c[keep] = np.linalg.solve(Lr, rhs)
-            except np.linalg.LinAlgError:
-                c[keep] = np.linalg.lstsq(Lr, rhs, rcond=None)[0]
+            c = solve(w * d * d, (w * d)[:, None] * v)
         scale = max(np.abs(c).max(), 1e-12)
         if np.abs(c - c_prev_outer).max() / scale < cfg.tol:
             break
@@ -506,14 +514,41 @@ def position_cameras(
     Kept for now: switching changes every output, and belongs with the bundle-adjustment accuracy work,
     measured end to end there.
     """
-    from prago_cli.stages.triangulation import build_tracks
+    n = len(component)
+    t_idx, v, t_w, t_inliers = direction_edges(component, R_abs, graph_edges, attach, pairs, matches, normalised, cameras,
+                                               two_view_cfg, attach_min_inliers, seed)
+    centres = average_translations(n, t_idx, v, t_w, bata_cfg, seed=seed)
+    out = Positions(centres=centres, edges=t_idx, directions=v, inliers=t_inliers)
+    if positioning_cfg.enabled and n > 2:
+        tracks, bearings = point_tracks(component, t_inliers, features, normalised)
+        refined = refine_positions_with_points(R_abs, centres, tracks, bearings, t_idx, v, positioning_cfg)
+        if refined is not None:
+            out.centres, out.positioned_with_points = refined, True
+    return out
+
+
+def direction_edges(
+    component: list[int],
+    R_abs: np.ndarray,
+    graph_edges: list[tuple[int, int]],
+    attach: set[tuple[int, int]],
+    pairs: dict[tuple[int, int], PairGeometry],
+    matches: dict[tuple[int, int], np.ndarray],
+    normalised: list[np.ndarray],
+    cameras: list[CameraSpec],
+    two_view_cfg,
+    attach_min_inliers: int,
+    seed: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[tuple[int, int], np.ndarray]]:
+    """The edges BATA averages: :func:`reestimate_directions` for every pair, then, for a camera that no
+    re-estimated direction reaches, its view-graph edges' 5-point directions. Returns (E, 2) local pairs, (E, 3)
+    unit world directions of ``c_i - c_j``, (E,) weights and the re-estimated pairs' inliers (global pairs)."""
     from prago_cli.stages.view_graph import UnionFind
 
-    n = len(component)
     local = {g: k for k, g in enumerate(component)}
     t_pairs, t_dirs, t_w, t_inliers = reestimate_directions(component, R_abs, matches, normalised, cameras, attach, two_view_cfg,
                                                             attach_min_inliers, seed)
-    sets = UnionFind(n)
+    sets = UnionFind(len(component))
     for a, b in t_pairs:
         sets.union(a, b)
     for e in graph_edges:
@@ -523,17 +558,21 @@ def position_cameras(
             t_dirs.append(pairs[e].cam2_from_cam1.t)
             t_w.append(float(pairs[e].num_inliers))
     t_idx = np.array(t_pairs, dtype=np.int64).reshape(-1, 2)
-    v = edge_directions(R_abs, t_idx, np.array(t_dirs).reshape(-1, 3))
-    centres = average_translations(n, t_idx, v, np.array(t_w), bata_cfg, seed=seed)
-    out = Positions(centres=centres, edges=t_idx, directions=v, inliers=t_inliers)
-    if positioning_cfg.enabled and n > 2:
-        cand_tracks, _ = build_tracks([len(f) for f in features], t_inliers)
-        local_tracks = [np.stack([[local[int(a)] for a in t[:, 0]], t[:, 1]], 1) for t in cand_tracks]
-        bearings = []
-        for g in component:
-            x = np.c_[normalised[g], np.ones(len(normalised[g]))]
-            bearings.append(x / np.linalg.norm(x, axis=1, keepdims=True))
-        refined = refine_positions_with_points(R_abs, centres, local_tracks, bearings, t_idx, v, positioning_cfg)
-        if refined is not None:
-            out.centres, out.positioned_with_points = refined, True
-    return out
+    return t_idx, edge_directions(R_abs, t_idx, np.array(t_dirs).reshape(-1, 3)), np.array(t_w), t_inliers
+
+
+def point_tracks(
+    component: list[int], inliers: dict[tuple[int, int], np.ndarray], features: list[ImageFeatures], normalised: list[np.ndarray]
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """What :func:`refine_positions_with_points` takes: the tracks of the pairs' ``inliers`` as (local camera,
+    keypoint) arrays, and per camera of the component its keypoints' unit bearings (camera axes)."""
+    from prago_cli.stages.triangulation import build_tracks
+
+    local = {g: k for k, g in enumerate(component)}
+    cand_tracks, _ = build_tracks([len(f) for f in features], inliers)
+    tracks = [np.stack([[local[int(a)] for a in t[:, 0]], t[:, 1]], 1) for t in cand_tracks]
+    bearings = []
+    for g in component:
+        x = np.c_[normalised[g], np.ones(len(normalised[g]))]
+        bearings.append(x / np.linalg.norm(x, axis=1, keepdims=True))
+    return tracks, bearings
