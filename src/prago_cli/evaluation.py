@@ -77,6 +77,28 @@ Each run (graph) contributes its ``rot_mean_deg`` and ``pos_mean_m``: ``rot_medi
 (``pos_pct_below`` likewise) and ``registration_rate`` the fraction of graphs with every image
 registered (``n_registered == n_images``).
 
+Per-camera confidence (:func:`with_confidences`, :func:`auroc`, :func:`calibration`)
+-------------------------------------------------------------------------------------
+
+When the run's ``prago_run.json`` holds ``images.<name>.confidence`` (the predicted probability that the
+image's rotation error is under 5 degrees), each registered image's ``per_image`` entry gets its
+``confidence`` and the result a ``confidence`` object over the registered images that have one
+(``n_images`` of them; ``n_correct`` with ``rot_err_deg < threshold_deg``, 5):
+
+``auroc``
+    The area under the ROC curve of the confidence as a score for the event ``rot_err_deg < 5``: the
+    Mann-Whitney statistic ``(sum of the positives' ranks - P (P + 1) / 2) / (P N)`` with tied scores given
+    their average rank, i.e. the probability that a random correct image scores above a random wrong one
+    (ties count one half). ``None`` when only one class is present.
+``ece``, ``bins``
+    Expected calibration error over 10 equal-width bins of ``[0, 1]`` (bin ``k`` holds ``k/10 <= c <
+    (k+1)/10``, the last also ``c = 1``): ``sum_k (n_k / n) |freq_k - conf_k|`` with ``conf_k`` the bin's
+    mean confidence and ``freq_k`` its observed frequency of the event; ``bins`` lists ``lo``, ``hi``,
+    ``count``, ``mean_confidence`` and ``frequency`` (``None`` for an empty bin). ``None`` for no image.
+``mean_confidence``, ``accuracy``
+    The mean confidence and the observed frequency of the event over the ``n_images`` images.
+:func:`summarize` pools the images of every run that has confidences into one such object.
+
 Threshold keys are strings made by :func:`format_threshold` (``5.0 -> "5"``, ``0.05 -> "0.05"``).
 """
 
@@ -94,7 +116,11 @@ from prago_cli.io.untrusted import first_line, input_error, show_str
 from prago_cli.geometry.rotations import angle_between, geodesic_l1_mean
 
 __all__ = [
+    "CONFIDENCE_THRESHOLD_DEG",
     "EvalConfig",
+    "auroc",
+    "calibration",
+    "confidence_metrics",
     "evaluate",
     "evaluate_model_dir",
     "find_models",
@@ -104,8 +130,16 @@ __all__ = [
     "pose_auc",
     "summarize",
     "umeyama_sim3",
+    "with_confidences",
 ]
 
+CONFIDENCE_THRESHOLD_DEG = 5.0  # the event a run's confidence predicts: rotation error below this
+CONFIDENCE_DEFINITION = (
+    "Over the registered images with a confidence in prago_run.json (the predicted probability that "
+    "rot_err_deg < threshold_deg): auroc, the Mann-Whitney AUROC of the confidence for that event (ties: "
+    "average ranks; None with one class only); ece, the expected calibration error over 10 equal-width bins; "
+    "bins, per bin the count, mean confidence and observed frequency."
+)
 UNREGISTERED_ROT_ERR_DEG = 180.0
 DEGENERATE_TRANS_ERR_DEG = 180.0
 _COLLINEAR_RTOL = 1e-6  # second / first singular value of centred points below this: collinear
@@ -527,6 +561,109 @@ def evaluate_model_dir(
     return out
 
 
+# ------------------------------------------------------------------------------------- confidence
+
+
+def _scores_labels(scores: Sequence[float], labels: Sequence[bool]) -> tuple[np.ndarray, np.ndarray]:
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    y = np.asarray(labels).ravel()
+    if len(s) != len(y):
+        raise ValueError(f"{len(s)} scores but {len(y)} labels")
+    if not np.all(np.isfinite(s)):
+        raise ValueError("scores must be finite")
+    return s, y.astype(bool)
+
+
+def auroc(scores: Sequence[float], labels: Sequence[bool]) -> float | None:
+    """Area under the ROC curve of ``scores`` for the positive ``labels``: the Mann-Whitney U statistic over
+    ``P * N`` (tied scores get their average rank, so a tie between a positive and a negative counts 1/2).
+    ``None`` when all labels are the same (or there are none)."""
+    s, y = _scores_labels(scores, labels)
+    n_pos = int(y.sum())
+    n_neg = len(y) - n_pos
+    if n_pos == 0 or n_neg == 0:
+        return None
+    _, inverse, counts = np.unique(s, return_inverse=True, return_counts=True)
+    last = np.cumsum(counts)  # 1-based rank of each distinct score's last occurrence
+    ranks = (last - (counts - 1) / 2.0)[inverse]  # average rank of each tie group
+    u = float(ranks[y].sum()) - n_pos * (n_pos + 1) / 2.0
+    return u / (n_pos * n_neg)
+
+
+def calibration(scores: Sequence[float], labels: Sequence[bool], bins: int = 10) -> dict:
+    """Reliability of probabilities ``scores`` (in [0, 1]) for the events ``labels``, over ``bins`` equal-width
+    bins (bin ``k``: ``k / bins <= s < (k + 1) / bins``; the last also holds ``s = 1``).
+
+    Returns ``{"n", "ece", "bins": [{"lo", "hi", "count", "mean_confidence", "frequency"}]}``; ``ece`` is
+    ``sum_k (count_k / n) |frequency_k - mean_confidence_k|`` (``None`` when ``n = 0``), and an empty bin's
+    mean and frequency are ``None``.
+    """
+    if bins < 1:
+        raise ValueError(f"bins must be positive, got {bins}")
+    s, y = _scores_labels(scores, labels)
+    if np.any((s < 0.0) | (s > 1.0)):
+        raise ValueError("scores must be probabilities in [0, 1]")
+    k = np.clip(np.floor(s * bins).astype(np.int64), 0, bins - 1)
+    out_bins = []
+    ece = 0.0
+    for b in range(bins):
+        sel = k == b
+        count = int(sel.sum())
+        conf = float(s[sel].mean()) if count else None
+        freq = float(y[sel].mean()) if count else None
+        if count:
+            ece += count / len(s) * abs(freq - conf)
+        out_bins.append({"lo": b / bins, "hi": (b + 1) / bins, "count": count, "mean_confidence": conf, "frequency": freq})
+    return {"n": int(len(s)), "ece": float(ece) if len(s) else None, "bins": out_bins}
+
+
+def confidence_metrics(confidences: Sequence[float], rot_err_deg: Sequence[float],
+                       threshold_deg: float = CONFIDENCE_THRESHOLD_DEG, bins: int = 10) -> dict:
+    """The ``confidence`` object (see the module docstring) of per-image confidences and rotation errors."""
+    c = np.asarray(confidences, dtype=np.float64).ravel()
+    ok = np.asarray(rot_err_deg, dtype=np.float64).ravel() < threshold_deg
+    cal = calibration(c, ok, bins)
+    return {
+        "threshold_deg": float(threshold_deg),
+        "n_images": int(len(c)),
+        "n_correct": int(ok.sum()),
+        "auroc": auroc(c, ok),
+        "ece": cal["ece"],
+        "mean_confidence": _stat(c, np.mean),
+        "accuracy": _stat(ok.astype(np.float64), np.mean),
+        "bins": cal["bins"],
+    }
+
+
+def _confidence_pairs(result: dict) -> tuple[list[float], list[float]]:
+    """(confidences, rotation errors) of the registered images of an evaluation that carry a confidence."""
+    conf, err = [], []
+    for entry in result.get("per_image", {}).values():
+        if entry.get("registered") and entry.get("confidence") is not None:
+            conf.append(float(entry["confidence"]))
+            err.append(float(entry["rot_err_deg"]))
+    return conf, err
+
+
+def with_confidences(result: dict, confidences: dict[str, float]) -> dict:
+    """``result`` (of :func:`evaluate` or :func:`evaluate_model_dir`) with each registered image's
+    ``confidence`` in ``per_image`` and the ``confidence`` object (also in each of ``models``); ``result``
+    itself unchanged when ``confidences`` is empty (a run from before confidences)."""
+    if not confidences:
+        return result
+    out = dict(result)
+    out["per_image"] = {
+        name: ({**entry, "confidence": float(confidences[name])} if entry.get("registered") and name in confidences else dict(entry))
+        for name, entry in result["per_image"].items()
+    }
+    out["confidence"] = confidence_metrics(*_confidence_pairs(out))
+    if "models" in result:
+        out["models"] = [with_confidences(m, confidences) for m in result["models"]]
+    if "definitions" in result:
+        out["definitions"] = {**result["definitions"], "confidence": CONFIDENCE_DEFINITION}
+    return out
+
+
 def summarize(
     results: list[dict],
     rot_thresholds: Sequence[float] = (3, 5, 10, 30, 45),
@@ -537,7 +674,7 @@ def summarize(
     pos = np.array([r["pos_mean_m"] for r in results], dtype=np.float64)
     full = np.array([r["n_registered"] == r["n_images"] for r in results], dtype=bool)
     pct = lambda x, t: float(100.0 * np.mean(x < t)) if len(x) else None  # noqa: E731
-    return {
+    out = {
         "n_graphs": len(results),
         "rot_median_graph_mean_deg": _stat(rot, np.median),
         "rot_mean_graph_mean_deg": _stat(rot, np.mean),
@@ -548,3 +685,13 @@ def summarize(
         "registration_rate": _stat(full, np.mean),
         "definitions": dict(SUMMARY_DEFINITIONS),
     }
+    with_conf = [r for r in results if "confidence" in r]
+    if with_conf:  # the registered images of every run with confidences, pooled
+        conf, err = [], []
+        for r in with_conf:
+            c, e = _confidence_pairs(r)
+            conf += c
+            err += e
+        out["confidence"] = {"n_graphs": len(with_conf), **confidence_metrics(conf, err)}
+        out["definitions"]["confidence"] = "Pooled over the graphs with confidences: " + CONFIDENCE_DEFINITION
+    return out

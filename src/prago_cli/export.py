@@ -11,8 +11,9 @@ Formats (``FORMATS``), each naming its convention inside the file:
     ``fl_x``, ``fl_y``, ``cx``, ``cy``, ``w``, ``h``, the distortion keys the COLMAP model has (``k1`` ...
     ``k4``, ``p1``, ``p2``), and ``frames: [{file_path, transform_matrix, colmap_im_id}]`` where
     ``transform_matrix`` is the 4x4 camera-to-world matrix with OpenGL camera axes (x right, y up, the
-    camera looks down -z). The world frame is the model's own: no axis reordering, hence no
-    ``applied_transform``. Intrinsics are top-level when all cameras agree, else per frame (nerfstudio
+    camera looks down -z), and ``confidence`` (prago's probability that the image's rotation error is
+    under 5 degrees) where the run's ``prago_run.json`` has it. The world frame is the model's own: no
+    axis reordering, hence no ``applied_transform``. Intrinsics are top-level when all cameras agree, else per frame (nerfstudio
     reads both). ``cx``/``cy`` are COLMAP's values unchanged: nerfstudio and instant-ngp put pixel
     centres at +0.5 from the image corner as COLMAP does (nerfstudio's ``colmap_to_json`` copies them
     too; see :data:`prago_cli.io.conventions.COLMAP_TO_NERFSTUDIO_PIXEL_SHIFT`). The key ``prago``
@@ -25,8 +26,11 @@ Formats (``FORMATS``), each naming its convention inside the file:
     image's index in name order. Lines are sorted by timestamp; ``#`` lines are comments.
 ``csv``
     One row per image: ``image_id, image_name, camera_id``, then ``cam_from_world`` and ``world_from_cam``
-    as ``qw, qx, qy, qz, tx, ty, tz`` each (``world_from_cam`` t is the camera centre); ``#`` comment lines
-    first name the convention.
+    as ``qw, qx, qy, qz, tx, ty, tz`` each (``world_from_cam`` t is the camera centre), then ``confidence``
+    (empty where unknown); ``#`` comment lines first name the convention.
+
+Confidences come from the ``prago_run.json`` in the model folder or its parent (a ``prago run`` output);
+a model from elsewhere, or a run from before confidences, has none.
 
 The ``*_text`` / ``transforms_json`` functions are pure (model in, text or dict out);
 :func:`export_model` reads a model and writes a file or folder atomically.
@@ -54,6 +58,7 @@ from prago_cli.io.conventions import (
     cam_from_world_to_world_from_cam,
     rigid_from_pycolmap,
 )
+from prago_cli.report import run_confidences
 
 FORMATS = ("colmap-txt", "transforms-json", "tum", "csv")
 
@@ -121,8 +126,11 @@ def _registered(rec) -> list:
 # ------------------------------------------------------------------------------------------------ formats
 
 
-def transforms_json(rec, image_prefix: str = "images", source: str | None = None) -> dict[str, Any]:
-    """nerfstudio / instant-ngp ``transforms.json`` content (see the module docstring)."""
+def transforms_json(rec, image_prefix: str = "images", source: str | None = None,
+                    confidences: dict[str, float] | None = None) -> dict[str, Any]:
+    """nerfstudio / instant-ngp ``transforms.json`` content (see the module docstring); ``confidences``:
+    image name -> confidence, a frame's ``confidence`` key where known."""
+    confidences = confidences or {}
     images = _registered(rec)
     intrinsics = {im.image_id: _nerfstudio_intrinsics(rec.cameras[im.camera_id]) for im in images}
     shared = len({json.dumps(v, sort_keys=True) for v in intrinsics.values()}) == 1
@@ -136,6 +144,8 @@ def transforms_json(rec, image_prefix: str = "images", source: str | None = None
             "transform_matrix": cam_from_world_to_opengl_c2w(rigid_from_pycolmap(im.cam_from_world())).tolist(),
             "colmap_im_id": int(im.image_id),
         }
+        if im.name in confidences:
+            frame["confidence"] = float(confidences[im.name])
         if not shared:
             frame.update({k: v for k, v in intrinsics[im.image_id].items() if k != "camera_model"})
         frames.append(frame)
@@ -154,6 +164,8 @@ def transforms_json(rec, image_prefix: str = "images", source: str | None = None
         "pixels": "cx, cy as in COLMAP (upper-left image corner at (0, 0), pixel centres at +0.5, as nerfstudio's rays)",
         "file_path": f"image name prefixed with {image_prefix!r}" if image_prefix else "image name (relative to the image folder)",
     }
+    if confidences:
+        out["prago"]["confidence"] = "per frame where known: prago's probability that the image's rotation error is under 5 degrees"
     return out
 
 
@@ -209,15 +221,19 @@ CSV_COLUMNS = (
     "image_id", "image_name", "camera_id",
     *(f"cam_from_world_{k}" for k in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")),
     *(f"world_from_cam_{k}" for k in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")),
+    "confidence",
 )
 
 
-def csv_text(rec, source: str | None = None) -> str:
-    """Poses as CSV (see the module docstring); ``#`` comment lines first."""
+def csv_text(rec, source: str | None = None, confidences: dict[str, float] | None = None) -> str:
+    """Poses as CSV (see the module docstring); ``#`` comment lines first; ``confidences``: image name ->
+    confidence (the column is empty for the others)."""
+    confidences = confidences or {}
     buf = io.StringIO()
     buf.write(f"# prago {__version__} export --format csv" + (f" of {source}" if source else "") + "\n")
     buf.write(f"# {POSE_CONVENTION}; R from (qw, qx, qy, qz)\n")
     buf.write("# world_from_cam: the inverse (camera-to-world): world_from_cam_t is the camera centre in world coordinates\n")
+    buf.write("# confidence: prago's probability that the image's rotation error is under 5 degrees (empty: unknown)\n")
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(CSV_COLUMNS)
     for im in _registered(rec):
@@ -225,6 +241,7 @@ def csv_text(rec, source: str | None = None) -> str:
         row: list[Any] = [int(im.image_id), im.name, int(im.camera_id)]
         for pose in (cam_from_world, cam_from_world_to_world_from_cam(cam_from_world)):
             row += [_num(v) for v in (*matrix_to_quat(pose.R), *pose.t)]
+        row.append(_num(confidences[im.name]) if im.name in confidences else "")
         writer.writerow(row)
     return buf.getvalue()
 
@@ -264,15 +281,20 @@ def export_model(model: Path, fmt: str, out: Path, overwrite: bool = False, mode
     model_dir = resolve_model_dir(model, model_index)
     rec = read_reconstruction(model_dir)
     source = str(model_dir)
+    registered = {im.name for im in _registered(rec)}
+    confidences = {n: c for n, c in run_confidences(model_dir).items() if n in registered}
     if fmt == "colmap-txt":
         _write_folder(out, colmap_text_files(rec, source), overwrite)
     elif fmt == "transforms-json":
-        _write_file(out, json.dumps(transforms_json(rec, image_prefix, source), indent=1) + "\n", overwrite)
+        _write_file(out, json.dumps(transforms_json(rec, image_prefix, source, confidences), indent=1) + "\n", overwrite)
     elif fmt == "tum":
         _write_file(out, tum_text(rec, source), overwrite)
     else:
-        _write_file(out, csv_text(rec, source), overwrite)
-    return {"format": fmt, "model": source, "output": str(out), "num_images": len(_registered(rec))}
+        _write_file(out, csv_text(rec, source, confidences), overwrite)
+    summary: dict[str, Any] = {"format": fmt, "model": source, "output": str(out), "num_images": len(registered)}
+    if fmt in ("transforms-json", "csv"):
+        summary["num_with_confidence"] = len(confidences)
+    return summary
 
 
 def _write_file(path: Path, text: str, overwrite: bool) -> None:

@@ -26,6 +26,7 @@ from prago_cli.io.cameras import resolve_cameras
 from prago_cli.io.images import check_image_file, list_images
 from prago_cli.networks.guard import check_refined, choose_rotations, resolve_networks
 from prago_cli.stages.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
+from prago_cli.stages.confidence import ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params, predict
 from prago_cli.stages.rotation_averaging import average_rotations, matches_explained_score
 from prago_cli.stages.translation_averaging import position_cameras, weakly_constrained
 from prago_cli.stages.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
@@ -117,11 +118,11 @@ def triangulate_model(
     return xyz, kept, errors, ambiguous, len(tracks)
 
 
-def _component_rotations(component, graph_edges, attach, ev: Evidence, cfg: RunConfig, nets) -> tuple[np.ndarray, list, np.ndarray, list, dict | None]:
+def _component_rotations(component, graph_edges, attach, ev: Evidence, cfg: RunConfig, nets):
     """Rotation averaging of one component, the averaging network consulted where it runs.
 
-    Returns (rotations in component order, the edges averaged, their (E, 2) local indices, the parts that
-    solid edges hold together, the network's decision or None)."""
+    Returns (rotations in component order, the edges averaged, their (E, 2) local indices, their relative
+    rotations (E, 3, 3), the parts that solid edges hold together, the network's decision or None)."""
     comp = set(component)
     local = {g: k for k, g in enumerate(component)}
     cand = sorted(p for p, g in ev.pairs.items() if g.status == "ok" and p[0] in comp and p[1] in comp)
@@ -138,7 +139,48 @@ def _component_rotations(component, graph_edges, attach, ev: Evidence, cfg: RunC
     if cfg.rotation.method == "prago" and nets is not None and "rago" in nets and len(idx):
         local_parts = [[local[g] for g in part] for part in parts]
         R_abs, decision = choose_rotations(R_abs, nets, idx, R_rel, [ev.pairs[e] for e in ra_edges], local_parts, score, cfg)
-    return R_abs, ra_edges, idx, parts, decision
+    return R_abs, ra_edges, idx, R_rel, parts, decision
+
+
+@dataclasses.dataclass
+class ComponentPoses:
+    """One component's poses before triangulation, and what the confidence is computed from."""
+
+    cam_from_world: dict[int, Rigid3]  # per global image index
+    positions: object  # translation_averaging.Positions (local indices)
+    edges: list[tuple[int, int]]  # the pairs the rotation averaging used (global)
+    parts: list[list[int]]  # parts that solid edges hold together, largest first (global)
+    weakly_constrained: list[int]  # local indices
+    confidence_inputs: ConfidenceInputs
+    rotation_decision: dict | None
+
+
+def pose_component(component: list[int], graph: ViewGraph, ev: Evidence, cfg: RunConfig, timer: _Timer, nets: dict | None = None) -> ComponentPoses:
+    """Rotation averaging, translation averaging (with positioning) and the confidence inputs of one
+    connected component (global image indices)."""
+    comp = set(component)
+    graph_edges = [e for e in graph.edges if e[0] in comp and e[1] in comp]
+    attach = set(graph.attach_edges)
+    with timer.stage("rotation_averaging"):
+        R_abs, ra_edges, idx, R_rel, parts, decision = _component_rotations(component, graph_edges, attach, ev, cfg, nets)
+    with timer.stage("translation_averaging"):
+        pos = position_cameras(component, R_abs, graph_edges, attach, ev.pairs, ev.matches, ev.normalised, ev.cameras, ev.features,
+                               cfg.two_view, cfg.view_graph.attach_min_inliers, cfg.translation, cfg.positioning, cfg.seed)
+    cam_from_world = {g: Rigid3(R_abs[k], -R_abs[k] @ pos.centres[k]) for k, g in enumerate(component)}
+    weak = weakly_constrained(len(component), pos.edges)
+    in_graph = set(graph_edges)
+    tier = np.array([2 if e in attach else (1 if e in in_graph else 0) for e in ra_edges], dtype=np.int64)
+    support = np.array([[g.num_inliers, g.num_matches, len(g.box_matches), g.median_tri_angle_deg] for g in (ev.pairs[e] for e in ra_edges)],
+                       dtype=np.float64).reshape(-1, 4)
+    local = {g: k for k, g in enumerate(component)}
+    outside = np.zeros(len(component), dtype=bool)
+    for part in parts[1:]:
+        outside[[local[g] for g in part]] = True
+    weak_mask = np.zeros(len(component), dtype=bool)
+    weak_mask[list(weak)] = True
+    inputs = confidence_inputs(len(component), idx, R_rel, support, tier, R_abs, pos.centres, np.asarray(pos.edges).reshape(-1, 2),
+                               np.asarray(pos.directions).reshape(-1, 3), outside, weak_mask)
+    return ComponentPoses(cam_from_world, pos, list(ra_edges), parts, list(weak), inputs, decision)
 
 
 def reconstruct_component(
@@ -148,35 +190,34 @@ def reconstruct_component(
     cfg: RunConfig,
     timer: _Timer,
     nets: dict | None = None,
+    confidence: ConfidenceParams | None = None,
 ) -> ModelResult:
-    """Rotation averaging, translation averaging (with positioning) and triangulation of one connected
-    component (global image indices)."""
+    """:func:`pose_component`, the confidence and triangulation of one connected component (global image indices)."""
+    poses = pose_component(component, graph, ev, cfg, timer, nets)
+    cam_from_world, pos = poses.cam_from_world, poses.positions
     comp = set(component)
     graph_edges = [e for e in graph.edges if e[0] in comp and e[1] in comp]
-    attach = set(graph.attach_edges)
-    with timer.stage("rotation_averaging"):
-        R_abs, ra_edges, idx, parts, decision = _component_rotations(component, graph_edges, attach, ev, cfg, nets)
-    with timer.stage("translation_averaging"):
-        pos = position_cameras(component, R_abs, graph_edges, attach, ev.pairs, ev.matches, ev.normalised, ev.cameras, ev.features,
-                               cfg.two_view, cfg.view_graph.attach_min_inliers, cfg.translation, cfg.positioning, cfg.seed)
-    cam_from_world = {g: Rigid3(R_abs[k], -R_abs[k] @ pos.centres[k]) for k, g in enumerate(component)}
+    conf: dict[int, float] = {}
+    if confidence is not None:
+        with timer.stage("confidence"):
+            conf = {g: float(p) for g, p in zip(component, predict(confidence, poses.confidence_inputs))}
     with timer.stage("triangulation"):
         seeds = {e: ev.pairs[e].inlier_matches for e in graph_edges}
         seeds.update({e: m for e, m in pos.inliers.items() if e not in seeds})
         xyz, kept, errors, ambiguous, num_tracks = triangulate_model(component, cam_from_world, seeds, ev.matches, ev.cameras, ev.features, ev.normalised, cfg)
     stats = {
-        "num_images": len(component), "num_edges": int(len(idx)), "num_translation_edges": int(len(pos.edges)),
-        "weakly_constrained_images": [component[k] for k in weakly_constrained(len(component), pos.edges)],
+        "num_images": len(component), "num_edges": int(len(poses.edges)), "num_translation_edges": int(len(pos.edges)),
+        "weakly_constrained_images": [component[k] for k in poses.weakly_constrained],
         "positioned_with_points": pos.positioned_with_points,
-        "roughly_registered_images": sorted(k for part in parts[1:] for k in part),  # outside the largest part
+        "roughly_registered_images": sorted(k for part in poses.parts[1:] for k in part),  # outside the largest part
         "num_tracks": num_tracks, "num_ambiguous_tracks": int(ambiguous), "num_points3D": int(len(xyz)),
         "mean_track_length": float(np.mean([len(t) for t in kept])) if kept else 0.0,
         "mean_reprojection_error_px": float(np.mean(errors)) if len(errors) else 0.0,
     }
-    if decision is not None:
-        stats["rotation_network"] = decision
+    if poses.rotation_decision is not None:
+        stats["rotation_network"] = poses.rotation_decision
     return ModelResult(image_ids=sorted(component), cam_from_world=cam_from_world, points_xyz=xyz, points_rgb=_track_colours(kept, ev.features),
-                       points_error=errors, tracks=kept, edges=list(ra_edges), stats=stats)
+                       points_error=errors, tracks=kept, edges=list(poses.edges), stats=stats, confidence=conf)
 
 
 def _track_colours(tracks: list[np.ndarray], features: list[ImageFeatures]) -> np.ndarray:
@@ -235,7 +276,11 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
             counts["refinement"] = _refine_pairs(ev, graph, nets, cfg)
     if not graph.components:
         raise _no_edge_error(cfg, counts, images_dir)
-    models = [reconstruct_component(comp, graph, ev, cfg, timer, nets) for comp in graph.components]
+    with timer.stage("confidence"):
+        confidence, conf_note = _confidence_params(cfg)
+    warnings += conf_note
+    counts["networks"]["confidence"] = confidence is not None
+    models = [reconstruct_component(comp, graph, ev, cfg, timer, nets, confidence) for comp in graph.components]
     cameras = ev.cameras
     if cfg.bundle_adjust.enabled:
         with timer.stage("bundle_adjustment"):
@@ -247,6 +292,27 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
         warnings += preload.notes  # e.g. the worker process failed and the networks ran here instead
     return RunResult(images=images, cameras=cameras, features=ev.features, pairs=ev.pairs, models=models, left_out=left_out,
                      stats=counts, timings=timer.timings, config=cfg.to_dict(), warnings=warnings)
+
+
+def _confidence_params(cfg: RunConfig) -> tuple[ConfidenceParams | None, list[str]]:
+    """The confidence network's weights (numpy), or None with ``networks.confidence=off`` or, under ``auto``,
+    when none are found. ``on`` without weights is an error (exit code 6)."""
+    from prago_cli.errors import WeightsError
+    from prago_cli.networks.weights import find_confidence_weights
+
+    if cfg.networks.confidence == "off":
+        return None, []
+    path = find_confidence_weights(cfg.networks.weights_dir)
+    if path is None:
+        if cfg.networks.confidence == "on":
+            raise WeightsError("no confidence weights (confidence_v1.npz) in the weights folders; prago info lists them")
+        return None, []
+    try:
+        return load_params(path), []
+    except Exception as err:  # noqa: BLE001 - a damaged file: the run goes on without the confidence
+        if cfg.networks.confidence == "on":
+            raise WeightsError(f"cannot read the confidence weights: {err}", path=path) from err
+        return None, [f"confidence weights unreadable ({path}: {type(err).__name__}); no per-camera confidence"]
 
 
 def _read_inputs(images_dir: Path, boxes_path: Path, cfg: RunConfig):
@@ -405,7 +471,7 @@ def _bundle_adjust(models: list[ModelResult], images: list[ImageInfo], ev: Evide
                 break
             seeds = {e: ev.pairs[e].inlier_matches for e in m.edges if e in ev.pairs}
             xyz, kept, errors, _, _ = triangulate_model(m.image_ids, m.cam_from_world, seeds, ev.matches, cameras, features, ev.normalised, cfg)
-            m = ModelResult(m.image_ids, m.cam_from_world, xyz, _track_colours(kept, features), errors, kept, m.edges, dict(m.stats))
+            m = ModelResult(m.image_ids, m.cam_from_world, xyz, _track_colours(kept, features), errors, kept, m.edges, dict(m.stats), dict(m.confidence))
         out.append(m)
     return out, cameras
 

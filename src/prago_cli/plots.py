@@ -6,7 +6,10 @@ session is untouched. Without it, :func:`require_matplotlib` raises :class:`Plot
 a command line the installation cannot serve) naming ``pip install prago[plot]``.
 
 * :func:`plot_eval`: per-camera rotation and position error histograms, natural and logarithmic count
-  axes (the form of the PRAGO paper's figures), over one evaluation or several (``--summary``).
+  axes (the form of the PRAGO paper's figures), over one evaluation or several (``--summary``); when the
+  runs carry per-camera confidences, a third row: the reliability diagram (observed frequency of rotation
+  error < 5 deg per confidence bin against the diagonal, with each bin's count) and the confidences of
+  the correct and the wrong cameras.
 * :func:`plot_run`: the largest model seen from above: the plane is spanned by the two principal axes of
   the camera centres (PCA, so any world up axis works), viewed from the side the cameras' mean up vector
   points to. Left, the view graph: nodes at the camera centres labelled by image name, edges coloured
@@ -79,11 +82,17 @@ def plot_eval(result: dict | Sequence[dict], png: Path, title: str | None = None
                 rot.append(entry["rot_err_deg"])
                 pos.append(entry["pos_err_m"])
     rot_a, pos_a = np.asarray(rot, float), np.asarray(pos, float)
-    fig = _figure(10.0, 7.0)
+    conf = [(e["confidence"], e["rot_err_deg"]) for r in results for e in r["per_image"].values()
+            if e["registered"] and e.get("confidence") is not None]
+    fig = _figure(10.0, 10.5 if conf else 7.0)
     from matplotlib.ticker import FuncFormatter, MaxNLocator
 
-    axes = fig.subplots(2, 2)
-    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.08, top=0.90, hspace=0.4, wspace=0.2)
+    axes = fig.subplots(3 if conf else 2, 2)
+    if conf:
+        fig.subplots_adjust(left=0.07, right=0.98, bottom=0.06, top=0.93, hspace=0.45, wspace=0.2)
+        _draw_reliability(axes[2, 0], axes[2, 1], np.array([c for c, _ in conf]), np.array([e for _, e in conf]))
+    else:
+        fig.subplots_adjust(left=0.07, right=0.98, bottom=0.08, top=0.90, hspace=0.4, wspace=0.2)
     unreg = n_total - len(rot_a)
     for row, (values, unit, label, colour) in enumerate(
         ((rot_a, "°", "rotation error (deg)", "tab:green"), (pos_a, " m", "position error (GT units)", "tab:purple"))
@@ -117,6 +126,46 @@ def plot_eval(result: dict | Sequence[dict], png: Path, title: str | None = None
     fig.suptitle(title or f"prago eval: {runs}{n_total} cameras, {len(rot_a)} registered"
                  + (f" ({unreg} unregistered, not drawn)" if unreg else ""), fontsize=11)
     return _save(fig, png)
+
+
+def _draw_reliability(ax, ax_hist, conf: np.ndarray, rot_err: np.ndarray) -> None:
+    """Reliability diagram (bars: observed frequency of the event per bin, counts above them) and the
+    histograms of the confidences of the correct and the wrong cameras."""
+    from matplotlib.ticker import MaxNLocator
+
+    from prago_cli.evaluation import CONFIDENCE_THRESHOLD_DEG, confidence_metrics
+
+    m = confidence_metrics(conf, rot_err)
+    tau = m["threshold_deg"]
+    width = 1.0 / len(m["bins"])
+    ax.plot([0, 1], [0, 1], color="0.4", linestyle="--", linewidth=1, label="perfect calibration")
+    for b in m["bins"]:
+        if not b["count"]:
+            continue
+        ax.bar(b["lo"], b["frequency"], width=width, align="edge", color="tab:blue", alpha=0.7, edgecolor="white")
+        ax.plot(b["mean_confidence"], b["frequency"], "o", color="tab:red", markersize=4)
+        ax.annotate(f"n={b['count']}", (b["lo"] + width / 2, b["frequency"]), textcoords="offset points", xytext=(0, 3),
+                    ha="center", fontsize=7)
+    ax.plot([], [], "o", color="tab:red", markersize=4, label="bin mean confidence")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.38)  # headroom: the counts, then the legend above them
+    ax.set_yticks(np.linspace(0.0, 1.0, 6))
+    ax.set_xlabel("predicted confidence")
+    ax.set_ylabel(f"share with rotation error < {tau:g}°")
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    ax.set_title(f"reliability: {m['n_images']} cameras, ECE {fmt(m['ece'])}, AUROC {fmt(m['auroc'])}", fontsize=10)
+    ax.legend(loc="upper left", fontsize=8, ncol=2)
+    ok = rot_err < CONFIDENCE_THRESHOLD_DEG
+    edges = np.linspace(0.0, 1.0, len(m["bins"]) + 1)
+    ax_hist.hist([conf[ok], conf[~ok]], bins=edges, stacked=True, color=["tab:green", "tab:red"], alpha=0.75,
+                 edgecolor="white", label=[f"error < {tau:g}° ({int(ok.sum())})", f"error >= {tau:g}° ({int((~ok).sum())})"])
+    ax_hist.set_xlim(0, 1)
+    ax_hist.set_ylim(0, ax_hist.get_ylim()[1] * 1.3)  # headroom for the legend
+    ax_hist.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax_hist.set_xlabel("predicted confidence")
+    ax_hist.set_ylabel("cameras")
+    ax_hist.set_title("confidence of the correct and the wrong cameras", fontsize=10)
+    ax_hist.legend(loc="upper left", fontsize=8)
 
 
 def _bins(values: np.ndarray, n: int = 30) -> np.ndarray:

@@ -171,6 +171,7 @@ class ModelResult:
     tracks: list[np.ndarray]  # P arrays of shape (L, 2): (image index, keypoint index)
     edges: list[tuple[int, int]]  # view-graph edges used
     stats: dict = field(default_factory=dict)
+    confidence: dict[int, float] = field(default_factory=dict)  # image index -> P(rotation error < 5 deg), from the averaging
 
 
 @dataclass

@@ -26,7 +26,8 @@ class _LazyGroup(click.Group):
     """A group whose lab commands are imported when called (or listed by ``--help``), not at start-up."""
 
     LAZY = {"synth": ("prago_cli.lab.synth.commands", "synth"), "train": ("prago_cli.lab.commands", "train_cmd"),
-            "bench": ("prago_cli.lab.commands", "bench_cmd")}
+            "bench": ("prago_cli.lab.commands", "bench_cmd"), "graphs": ("prago_cli.lab.commands", "graphs_cmd"),
+            "train-confidence": ("prago_cli.lab.commands", "train_confidence_cmd")}
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted(set(super().list_commands(ctx)) | set(self.LAZY))
@@ -180,6 +181,7 @@ def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose
     with ProgressUI(not quiet and sys.stderr.isatty()) as progress:
         done = run(images, boxes, cfg, progress=progress, preload=loader)
     done.result.warnings[:0] = list(stale)
+    done.result.warnings += _confidence_warnings(done.summary)
     if not quiet:
         for w in done.result.warnings:
             out.print(f"[yellow]warning:[/] {escape(w)}", soft_wrap=True)
@@ -195,6 +197,16 @@ def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose
     finally:
         release_signals(deferred)
     return done.summary
+
+
+def _confidence_warnings(summary: dict) -> list[str]:
+    """The warning (kept with the run's, so prago_run.json holds it too) for registered images whose
+    confidence is under ``CONFIDENCE_WARN_BELOW``."""
+    from prago_cli.report import image_confidences, low_confidence_warning
+    from prago_cli.stages.confidence import CONFIDENCE_WARN_BELOW
+
+    w = low_confidence_warning(image_confidences(summary.get("images") or {}), CONFIDENCE_WARN_BELOW)
+    return [w] if w else []
 
 
 def _render_run(console, result, summary: dict, output: Path, verbose: int) -> None:
@@ -220,6 +232,11 @@ def _render_run(console, result, summary: dict, output: Path, verbose: int) -> N
     for name, info in summary["images"].items():
         if info["model"] is None:
             console.print(f"[yellow]left out:[/] {escape(name)}: {escape(info['reason'])}", soft_wrap=True)
+    from prago_cli.report import image_confidences, least_trusted
+
+    low = least_trusted(image_confidences(summary["images"]))
+    if low:
+        console.print("least trusted (P(rotation error < 5 deg)): " + ", ".join(f"{escape(n)} {c:.2f}" for n, c in low), soft_wrap=True)
     t = result.timings
     if verbose:
         console.print("timings: " + ", ".join(f"{k} {v:.2f}s" for k, v in t.items()))
@@ -243,7 +260,8 @@ def _render_run(console, result, summary: dict, output: Path, verbose: int) -> N
 def eval_cmd(pred: tuple[Path, ...], gt: Path, image_list, summary: bool, fold_translation: bool, as_json: bool, plot, verbose: int) -> None:
     """Score the poses of PRED (a COLMAP model, or a folder of sub-models 0, 1, ...) against GT."""
     try:
-        from prago_cli.evaluation import EvalConfig, evaluate_model_dir, summarize
+        from prago_cli.evaluation import EvalConfig, evaluate_model_dir, summarize, with_confidences
+        from prago_cli.report import run_confidences
 
         silence_colmap(verbose)
         cfg = EvalConfig(fold_translation=fold_translation)
@@ -255,10 +273,13 @@ def eval_cmd(pred: tuple[Path, ...], gt: Path, image_list, summary: bool, fold_t
         results = []
         for p in pred:
             names = names_override if names_override is not None else _run_image_names(p)
-            results.append(evaluate_model_dir(gt, p, names, cfg))
+            results.append(with_confidences(evaluate_model_dir(gt, p, names, cfg), run_confidences(p)))
         out: dict[str, Any] = summarize(results) if summary else results[0]
         if summary:
-            out["runs"] = [{"path": str(p), **{k: r[k] for k in ("n_images", "n_registered", "rot_mean_deg", "rot_median_deg", "pos_mean_m", "pos_median_m")}} for p, r in zip(pred, results)]
+            keys = ("n_images", "n_registered", "rot_mean_deg", "rot_median_deg", "pos_mean_m", "pos_median_m")
+            out["runs"] = [{"path": str(p), **{k: r[k] for k in keys},
+                            **({"confidence": {k: r["confidence"][k] for k in ("n_images", "auroc", "ece")}} if "confidence" in r else {})}
+                           for p, r in zip(pred, results)]
         if plot is not None:
             from prago_cli.plots import plot_eval
 
@@ -314,6 +335,8 @@ def _render_eval(console, out: dict, summary: bool) -> None:
                       *[fmt(v) for v in pos.values()], _num(out["pos_median_graph_mean_m"], " m"))
         console.print(table)
         console.print("η: median over graphs of the per-graph mean error; columns: % of graphs whose mean error is below the threshold")
+        if "confidence" in out:
+            console.print(_confidence_line(out["confidence"], f" of {out['confidence']['n_graphs']} runs"), soft_wrap=True)
         return
     console.print(f"registered {out['n_registered']} of {out['n_images']} images")
     table = Table(show_edge=False)
@@ -327,6 +350,25 @@ def _render_eval(console, out: dict, summary: bool) -> None:
         vals = out.get(key) or {}
         parts.append(" ".join(f"{label}@{k}={_num(v)}" for k, v in vals.items()))
     console.print("  ".join(parts))
+    if "confidence" in out:
+        from rich.markup import escape
+
+        conf = out["confidence"]
+        per = Table(show_edge=False)
+        for col, justify in (("image", "left"), ("rotation error (deg)", "right"), ("confidence", "right"), (f"< {conf['threshold_deg']:g}°", "center")):
+            per.add_column(col, justify=justify)
+        for name, e in out["per_image"].items():
+            ok = e["registered"] and e["rot_err_deg"] < conf["threshold_deg"]
+            per.add_row(escape(name), f"{e['rot_err_deg']:.2f}" if e["registered"] else "unregistered",
+                        _num(e.get("confidence")), "yes" if ok else "no")
+        console.print(per)
+        console.print(_confidence_line(conf), soft_wrap=True)
+
+
+def _confidence_line(conf: dict, where: str = "") -> str:
+    return (f"confidence (P(rotation error < {conf['threshold_deg']:g}°)) over {conf['n_images']} registered images{where}: "
+            f"AUROC {_num(conf['auroc']) if conf['auroc'] is not None or not conf['n_images'] else '- (one class only)'}, ECE {_num(conf['ece'])}, mean {_num(conf['mean_confidence'])} "
+            f"vs observed {_num(conf['accuracy'])}")
 
 
 def _num(v, unit: str = "") -> str:

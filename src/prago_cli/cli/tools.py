@@ -117,7 +117,8 @@ def export_cmd(sparse: Path, fmt: str, output: Path, model_index, image_prefix: 
                      fl_x fl_y cx cy w h (+ distortion), world axes unchanged
     tum              TUM RGB-D: timestamp tx ty tz qx qy qz qw, world_from_cam, OpenCV axes
     csv              cam_from_world and world_from_cam as qw qx qy qz tx ty tz per image
-    Each file names its convention in its header (JSON: the "prago" key).
+    Each file names its convention in its header (JSON: the "prago" key). csv and transforms-json
+    also carry each camera's confidence, P(rotation error < 5 deg), from the run's prago_run.json.
     """
     try:
         from prago_cli.export import export_model
@@ -128,7 +129,8 @@ def export_cmd(sparse: Path, fmt: str, output: Path, model_index, image_prefix: 
         fail(err, verbose)
         return
     if not quiet:
-        console().print(f"wrote {summary['output']} ({fmt}, {summary['num_images']} images from {summary['model']})", soft_wrap=True, markup=False)
+        with_conf = f", {summary['num_with_confidence']} with a confidence" if summary.get("num_with_confidence") else ""
+        console().print(f"wrote {summary['output']} ({fmt}, {summary['num_images']} images{with_conf} from {summary['model']})", soft_wrap=True, markup=False)
     if as_json:
         click.echo(json.dumps(summary, indent=1))
 

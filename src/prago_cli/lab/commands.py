@@ -70,6 +70,71 @@ def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, oracl
     _render(out)
 
 
+@click.command("graphs", context_settings=CONTEXT_SETTINGS)
+@click.argument("scenes", nargs=-1, required=True, type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="PoserNet-format graphs file to write.")
+@click.option("--boxes", "boxes_dir", type=click.Path(path_type=Path, exists=True, file_okay=False), default=None,
+              help="Folder of boxes files named <scene>.json (default: each scene's own boxes.json).")
+@click.option("--subsets", is_flag=True, help="Each scene's subsets.json instead of sampled subsets.")
+@click.option("--size", type=click.IntRange(5, 30), default=8, show_default=True, help="Images per graph.")
+@click.option("--num-graphs", type=click.IntRange(1), default=400, show_default=True, help="Sampled graphs per scene.")
+@click.option("--max-view-angle", type=click.FloatRange(0, 180, min_open=True), default=60.0, show_default=True,
+              help="Covisible: ground-truth viewing directions within this angle (degrees).")
+@click.option("--test-scenes", default="", help="Comma-separated scene names whose graphs go to the test split (leave-one-scene-out).")
+@click.option("--cache", "cache_dir", type=click.Path(path_type=Path), default=Path("graphs_cache"), show_default=True,
+              help="Features and pairs per scene, reused by later calls.")
+@click.option("--seed", type=click.IntRange(0), default=0, show_default=True)
+@click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes (the file does not depend on it).")
+@click.option("--no-run", is_flag=True, help="Graphs only: not the run's poses, errors and confidence inputs (much faster).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
+@click.option("-q", "--quiet", is_flag=True)
+def graphs_cmd(scenes, output, boxes_dir, subsets, size, num_graphs, max_view_angle, test_scenes, cache_dir, seed, workers, no_run, overwrite, quiet) -> None:
+    """Real view graphs from SCENES (folders with images/, gt/ and boxes), built by prago run's own stages."""
+    try:
+        from prago_cli.lab.real_graphs import GraphsConfig, SceneSpec, build_graphs
+
+        test = {t for t in test_scenes.split(",") if t}
+        specs = [SceneSpec(Path(s), boxes=(boxes_dir / f"{Path(s).name}.json") if boxes_dir else None,
+                           subsets=(Path(s) / "subsets.json") if subsets else None, split="test" if Path(s).name in test else "train")
+                 for s in scenes]
+        unknown = test - {Path(s).name for s in scenes}
+        if unknown:
+            raise click.BadParameter(f"not among the scenes: {', '.join(sorted(unknown))}", param_hint="--test-scenes")
+        cfg = GraphsConfig(size=size, num_graphs=num_graphs, max_view_angle_deg=max_view_angle, seed=seed, run=not no_run)
+        log = (lambda *a: None) if quiet else (lambda stage, done, total: _console().print(f"{stage}: {done}/{total}", markup=False)
+                                                if done == total or done % 100 == 0 else None)
+        report = build_graphs(specs, output, cfg, cache_dir, overwrite=overwrite, progress=log, workers=workers)
+    except click.BadParameter:
+        raise
+    except Exception as err:  # noqa: BLE001
+        fail(err)
+        return
+    click.echo(json.dumps({"output": str(output), "graphs": report.counts, "scenes": report.per_scene}, indent=1))
+
+
+@click.command("train-confidence", context_settings=CONTEXT_SETTINGS)
+@click.argument("graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Folder for confidence_v1.{pt,npz,json}.")
+@click.option("--dev", "dev_graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
+              help="Graphs of scenes never trained on (prago graphs --subsets on the dev sets): metrics only.")
+@click.option("--config", "config_path", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
+              help="JSON ConfidenceTrainConfig (default: the defaults; the shipped weights record theirs).")
+@click.option("--no-loso", is_flag=True, help="Skip the leave-one-scene-out folds (the final model only).")
+@click.option("-q", "--quiet", is_flag=True)
+def train_confidence_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet) -> None:
+    """Train the per-camera confidence on real graphs (prago graphs), leave-one-scene-out metrics, export."""
+    try:
+        from prago_cli.lab.confidence_train import ConfidenceTrainConfig, train_and_evaluate
+
+        cfg = ConfidenceTrainConfig(**json.loads(Path(config_path).read_text())) if config_path else ConfidenceTrainConfig()
+        log = (lambda m: None) if quiet else (lambda m: _console().print(m, markup=False))
+        info = train_and_evaluate(graphs, output, cfg, dev_graphs, loso=not no_loso, log=log)
+    except Exception as err:  # noqa: BLE001
+        fail(err)
+        return
+    click.echo(json.dumps(info, indent=1))
+
+
 def _render(out: dict) -> None:
     from rich.table import Table
 

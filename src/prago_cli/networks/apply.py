@@ -27,6 +27,7 @@ class NetworkUse(StrChoice):
 @dataclass(frozen=True)
 class NetworksConfig:
     refine: NetworkUse = NetworkUse.AUTO  # auto: the refinement network whenever its weights load | on | off (--refine/--no-refine)
+    confidence: NetworkUse = NetworkUse.AUTO  # the per-camera confidence (numpy, no torch): auto whenever its weights are found | on | off
     weights_dir: str | None = None  # default: $PRAGO_WEIGHTS_DIR, the packaged weights, the repository's weights/
     rago_iterations: int | None = None  # iterations of the averaging network; None: what the weights were trained for
     max_cameras: int = 500  # larger graphs take the classical path

@@ -65,6 +65,19 @@ def weights_search_path() -> list[tuple[str, Path]]:
     return out
 
 
+CONFIDENCE_FILE = "confidence_v1.npz"
+
+
+def find_confidence_weights(weights_dir: str | Path | None = None) -> Path | None:
+    """The confidence network's numpy weights: in ``weights_dir`` if given, else the first folder of
+    :func:`weights_search_path` that holds them; None when there are none."""
+    folders = [Path(weights_dir)] if weights_dir else [f for _, f in weights_search_path()]
+    for folder in folders:
+        if (folder / CONFIDENCE_FILE).is_file():
+            return folder / CONFIDENCE_FILE
+    return None
+
+
 def default_weights_dir() -> Path | None:
     """The first folder of :func:`weights_search_path` that holds a manifest, or None."""
     for _origin, folder in weights_search_path():

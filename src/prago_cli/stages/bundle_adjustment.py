@@ -67,7 +67,7 @@ def filter_observations(
     out = ModelResult(
         image_ids=model.image_ids, cam_from_world=model.cam_from_world, points_xyz=xyz.reshape(-1, 3),
         points_rgb=rgb.astype(np.uint8).reshape(-1, 3), points_error=np.array(errs), tracks=tracks,
-        edges=model.edges, stats=dict(model.stats),
+        edges=model.edges, stats=dict(model.stats), confidence=dict(model.confidence),
     )
     return out, removed
 

@@ -1,0 +1,292 @@
+"""``prago train-confidence``: the per-camera confidence network, trained on real graphs from ``prago graphs``.
+
+Data: every model of every graph's ``prago_meta.run`` (the run's own confidence inputs and each camera's
+rotation error): one sample per registered camera, label ``rotation error < 5 deg``. Training: binary
+cross-entropy, Adam, a fixed number of epochs, one CPU thread, batches of whole graphs in a seeded order,
+so the weights are a function of the graphs file and the config. Leave-one-scene-out
+(:func:`leave_one_scene_out`) trains one model per held-out scene group on the others.
+
+The network (:class:`ConfidenceNet`) is exported as TorchScript (``confidence_v1.pt``, the golden
+reference) and as numpy arrays (``confidence_v1.npz``), which :func:`prago_cli.stages.confidence.predict`
+evaluates at run time without torch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from prago_cli.stages.confidence import EDGE_FEATURES, NODE_FEATURES
+
+ROT_OK_DEG = 5.0
+
+
+@dataclass(frozen=True)
+class ConfidenceTrainConfig:
+    hidden: int = 32
+    rounds: int = 2
+    epochs: int = 60
+    batch_graphs: int = 32
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    # scene groups that must stay on one side of a split (dinoRing's views are near-duplicates of dino's)
+    groups: dict[str, str] = field(default_factory=lambda: {"dinoRing": "dino"})
+
+
+@dataclass
+class Sample:
+    scene: str
+    graph: str
+    node_x: np.ndarray  # (n, F) float32
+    edge_index: np.ndarray  # (E, 2) int64
+    edge_x: np.ndarray  # (E, G) float32
+    label: np.ndarray  # (n,) float32, 1 = rotation error under 5 deg
+    rot_err_deg: np.ndarray  # (n,)
+
+
+def load_samples(path: Path, splits=None) -> list[Sample]:
+    """One sample per model of every graph (cameras of models of one image carry no information: none)."""
+    from prago_cli.lab.posernet_json import iter_posernet_json
+
+    out: list[Sample] = []
+    for split, k, g in iter_posernet_json(Path(path), splits):
+        run = g.meta.get("run")
+        if not run:
+            continue
+        err = run["rot_err_deg"]
+        for m in run["models"]:
+            imgs = m["images"]
+            e = np.array([err[i] for i in imgs], dtype=np.float64)
+            out.append(Sample(g.meta.get("scene", "?"), f"{split}[{k}]", np.asarray(m["node_x"], np.float32).reshape(len(imgs), NODE_FEATURES),
+                              np.asarray(m["edge_index"], np.int64).reshape(-1, 2), np.asarray(m["edge_x"], np.float32).reshape(-1, EDGE_FEATURES),
+                              (e < ROT_OK_DEG).astype(np.float32), e))
+    return out
+
+
+def _torch():
+    torch.set_num_threads(1)
+    return torch
+
+
+class ConfidenceNet(nn.Module):
+    """Per-camera P(rotation error < 5 deg).
+
+    forward(node_x (N, F) float32, edge_index (E, 2) int64 with i < j, edge_x (E, G) float32) -> (N,) float32,
+    F = NODE_FEATURES, G = EDGE_FEATURES (:func:`prago_cli.stages.confidence.confidence_inputs`). Several
+    graphs are one batch when their indices are offset (no edge between them)."""
+
+    def __init__(self, hidden: int, rounds: int):
+        super().__init__()
+        self.inp = nn.Linear(NODE_FEATURES, hidden)
+        self.msg = nn.ModuleList([nn.Linear(hidden + EDGE_FEATURES, hidden) for _ in range(rounds)])
+        self.upd = nn.ModuleList([nn.Linear(2 * hidden, hidden) for _ in range(rounds)])
+        self.out = nn.Linear(hidden, 1)
+        self.register_buffer("mean_x", torch.zeros(NODE_FEATURES))
+        self.register_buffer("std_x", torch.ones(NODE_FEATURES))
+        self.register_buffer("mean_e", torch.zeros(EDGE_FEATURES))
+        self.register_buffer("std_e", torch.ones(EDGE_FEATURES))
+
+    def logits(self, node_x: torch.Tensor, edge_index: torch.Tensor, edge_x: torch.Tensor) -> torch.Tensor:
+        x = (node_x - self.mean_x) / self.std_x
+        e = (edge_x - self.mean_e) / self.std_e
+        src = torch.cat([edge_index[:, 0], edge_index[:, 1]])
+        dst = torch.cat([edge_index[:, 1], edge_index[:, 0]])
+        ee = torch.cat([e, e], dim=0)
+        n = x.shape[0]
+        deg = torch.zeros(n, dtype=x.dtype).index_add_(0, dst, torch.ones(dst.shape[0], dtype=x.dtype)).clamp(min=1.0).unsqueeze(1)
+        h = torch.relu(self.inp(x))
+        for msg, upd in zip(self.msg, self.upd):
+            m = torch.relu(msg(torch.cat([h[src], ee], dim=1)))
+            agg = torch.zeros_like(h).index_add_(0, dst, m)
+            h = torch.relu(upd(torch.cat([h, agg / deg], dim=1)))
+        return self.out(h).squeeze(1)
+
+    def forward(self, node_x: torch.Tensor, edge_index: torch.Tensor, edge_x: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.logits(node_x, edge_index, edge_x))
+
+
+def make_net(cfg: ConfidenceTrainConfig, mean_x=None, std_x=None, mean_e=None, std_e=None) -> ConfidenceNet:
+    torch.manual_seed(cfg.seed)
+    net = ConfidenceNet(cfg.hidden, cfg.rounds)
+    with torch.no_grad():
+        for name, v in (("mean_x", mean_x), ("std_x", std_x), ("mean_e", mean_e), ("std_e", std_e)):
+            if v is not None:
+                getattr(net, name).copy_(torch.as_tensor(np.asarray(v, np.float32)))
+    return net
+
+
+def _batch(samples: list[Sample]):
+    torch = _torch()
+    offs = np.cumsum([0] + [len(s.node_x) for s in samples])
+    x = torch.from_numpy(np.concatenate([s.node_x for s in samples]))
+    ei = torch.from_numpy(np.concatenate([s.edge_index + o for s, o in zip(samples, offs)]).reshape(-1, 2))
+    ex = torch.from_numpy(np.concatenate([s.edge_x for s in samples]).reshape(-1, EDGE_FEATURES))
+    y = torch.from_numpy(np.concatenate([s.label for s in samples]))
+    return x, ei, ex, y
+
+
+def _stats(samples: list[Sample]):
+    X = np.concatenate([s.node_x for s in samples]).astype(np.float64)
+    Ex = np.concatenate([s.edge_x for s in samples]).astype(np.float64)
+    sx, se = X.std(0), Ex.std(0)
+    return X.mean(0), np.where(sx > 1e-6, sx, 1.0), Ex.mean(0), np.where(se > 1e-6, se, 1.0)
+
+
+def train(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Callable[[str], None] | None = None):
+    """A trained :class:`ConfidenceNet` (eval mode)."""
+    torch = _torch()
+    net = make_net(cfg, *_stats(samples))
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
+    loss_fn = torch.nn.BCEWithLogitsLoss()
+    for epoch in range(cfg.epochs):
+        order = rng.permutation(len(samples))
+        total = 0.0
+        for b in range(0, len(order), cfg.batch_graphs):
+            x, ei, ex, y = _batch([samples[k] for k in order[b : b + cfg.batch_graphs]])
+            opt.zero_grad()
+            loss = loss_fn(net.logits(x, ei, ex), y)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(y)
+        if log and (epoch + 1) % 10 == 0:
+            log(f"epoch {epoch + 1}/{cfg.epochs}: loss {total / max(sum(len(s.label) for s in samples), 1):.4f}")
+    net.eval()
+    return net
+
+
+def predict_samples(net, samples: list[Sample]) -> np.ndarray:
+    torch = _torch()
+    with torch.no_grad():
+        out = [net(*_batch([s])[:3]).numpy().astype(np.float64) for s in samples]
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def export_arrays(net) -> dict[str, np.ndarray]:
+    """The network as :class:`prago_cli.stages.confidence.ConfidenceParams` arrays (``x @ w + b`` layout)."""
+    sd = {k: v.detach().numpy().astype(np.float64) for k, v in net.state_dict().items()}
+    out = {"w_in": sd["inp.weight"].T, "b_in": sd["inp.bias"], "w_out": sd["out.weight"][0], "b_out": sd["out.bias"][0]}
+    for r in range(len(net.msg)):
+        out[f"w_msg.{r}"], out[f"b_msg.{r}"] = sd[f"msg.{r}.weight"].T, sd[f"msg.{r}.bias"]
+        out[f"w_upd.{r}"], out[f"b_upd.{r}"] = sd[f"upd.{r}.weight"].T, sd[f"upd.{r}.bias"]
+    for k in ("mean_x", "std_x", "mean_e", "std_e"):
+        out[k] = sd[k]
+    return out
+
+
+def group_of(scene: str, cfg: ConfidenceTrainConfig) -> str:
+    return cfg.groups.get(scene, scene)
+
+
+def leave_one_scene_out(samples: list[Sample], cfg: ConfidenceTrainConfig, log=None) -> dict[str, tuple[list[Sample], np.ndarray]]:
+    """Per scene group: its samples and the predictions of a model trained on every other group."""
+    out = {}
+    for grp in sorted({group_of(s.scene, cfg) for s in samples}):
+        train_s = [s for s in samples if group_of(s.scene, cfg) != grp]
+        test_s = [s for s in samples if group_of(s.scene, cfg) == grp]
+        if log:
+            log(f"fold {grp}: {len(train_s)} training models, {len(test_s)} held out")
+        out[grp] = (test_s, predict_samples(train(train_s, cfg), test_s))
+    return out
+
+
+def metrics(scores: np.ndarray, labels: np.ndarray, bins: int = 10) -> dict:
+    """AUROC (Mann-Whitney, ties averaged; None with one class), expected calibration error over ``bins``
+    equal-width bins, and the reliability diagram's bins."""
+    from scipy.stats import rankdata
+
+    s, y = np.asarray(scores, float), np.asarray(labels, float) > 0.5
+    pos, neg = int(y.sum()), int((~y).sum())
+    auroc = None
+    if pos and neg:
+        r = rankdata(s)
+        auroc = float((r[y].sum() - pos * (pos + 1) / 2) / (pos * neg))
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(s, edges[1:-1]), 0, bins - 1)
+    table, ece = [], 0.0
+    for b in range(bins):
+        m = which == b
+        if m.any():
+            conf, acc = float(s[m].mean()), float(y[m].mean())
+            ece += m.sum() / len(s) * abs(conf - acc)
+            table.append({"bin": [round(edges[b], 2), round(edges[b + 1], 2)], "count": int(m.sum()), "mean_confidence": round(conf, 4),
+                          "fraction_under_5_deg": round(acc, 4)})
+    return {"num_cameras": int(len(s)), "num_under_5_deg": pos, "auroc": auroc, "ece": float(ece) if len(s) else None, "reliability": table}
+
+
+def export(net, out_dir: Path, cfg: ConfidenceTrainConfig, extra: dict | None = None) -> dict:
+    """``confidence_v1.pt`` (TorchScript), ``confidence_v1.npz`` and ``confidence_v1.json`` (config, sha256)."""
+    torch = _torch()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scripted = torch.jit.script(net)
+    pt = out_dir / "confidence_v1.pt"
+    scripted.save(str(pt))
+    arrays = export_arrays(net)
+    npz = out_dir / "confidence_v1.npz"
+    with open(npz, "wb") as f:
+        np.savez(f, **arrays)
+    info = {"format": "prago-confidence/1", "config": asdict(cfg), **(extra or {}),
+            "sha256": {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in (npz,)}}
+    (out_dir / "confidence_v1.json").write_text(json.dumps(info, indent=1) + "\n")
+    return info
+
+
+def train_and_evaluate(graphs: Path, out_dir: Path, cfg: ConfidenceTrainConfig, dev_graphs: Path | None = None,
+                       loso: bool = True, log: Callable[[str], None] | None = None) -> dict:
+    """Leave-one-scene-out metrics on ``graphs`` (per scene group and pooled), the final model trained on all of
+    them, exported to ``out_dir``, and its metrics on ``dev_graphs`` (scenes never trained on). Returns the card's
+    numbers (also written to ``confidence_v1.json``)."""
+    samples = load_samples(graphs)
+    if not samples:
+        from prago_cli.errors import InputError
+
+        raise InputError("no graph with a run (prago graphs writes prago_meta.run)", path=graphs)
+    result: dict = {"data": {"graphs_file": Path(graphs).name, "num_models": len(samples),
+                             "num_cameras": int(sum(len(s.label) for s in samples)),
+                             "scenes": sorted({s.scene for s in samples})}}
+    if loso:
+        folds = leave_one_scene_out(samples, cfg, log)
+        per = {}
+        for grp, (test_s, pred) in folds.items():
+            y = np.concatenate([s.label for s in test_s])
+            per[grp] = metrics(pred, y)
+            scenes = sorted({s.scene for s in test_s})
+            if len(scenes) > 1:  # a group of several scenes: each on its own too
+                for sc in scenes:
+                    m = np.concatenate([np.full(len(s.label), s.scene == sc) for s in test_s])
+                    per[sc] = metrics(pred[m], y[m])
+        pooled_p = np.concatenate([p for _, p in folds.values()])
+        pooled_y = np.concatenate([np.concatenate([s.label for s in t]) for t, _ in folds.values()])
+        result["leave_one_scene_out"] = {"per_scene": per, "pooled": metrics(pooled_p, pooled_y)}
+    net = train(samples, cfg, log)
+    if dev_graphs is not None:
+        dev = load_samples(dev_graphs)
+        per = {}
+        for sc in sorted({s.scene for s in dev}):
+            sub = [s for s in dev if s.scene == sc]
+            per[sc] = metrics(predict_samples(net, sub), np.concatenate([s.label for s in sub]))
+        result["dev_graphs"] = {"file": Path(dev_graphs).name, "per_scene": per,
+                                "pooled": metrics(predict_samples(net, dev), np.concatenate([s.label for s in dev]))}
+    golden = _golden_inputs()
+    with torch.no_grad():
+        result["golden_output"] = [round(float(v), 6) for v in net(*golden)]
+    info = export(net, out_dir, cfg, result)
+    return info
+
+
+def _golden_inputs():
+    """A fixed 4-camera input (the golden test's): seeded random features on a graph with a triangle and a pendant camera."""
+    rng = np.random.default_rng(7)
+    x = torch.from_numpy(rng.uniform(0, 1, (4, NODE_FEATURES)).astype(np.float32))
+    ei = torch.tensor([[0, 1], [0, 2], [1, 2], [2, 3]], dtype=torch.int64)
+    ex = torch.from_numpy(rng.uniform(0, 1, (4, EDGE_FEATURES)).astype(np.float32))
+    return x, ei, ex

@@ -1,0 +1,210 @@
+"""Stage 7: a per-camera confidence: the probability that a registered image's rotation error is under 5 deg.
+
+Inputs (:func:`confidence_inputs`), all observable at run time, per component after the averaging:
+
+* per pair that the rotation averaging used (an undirected edge): its support (5-point inliers, inlier
+  ratio, matched boxes, median triangulation angle), its tier in the view graph, its residual against the
+  averaged rotations, and its direction's residual against BATA's centres;
+* per camera: aggregates of its edges (degree, inlier mass, the strongest and second-strongest edge, how
+  much of its support the averaged rotations agree with), the rotation cycles (triangles) through it, and
+  whether it lies outside the largest part that strong pairs hold together or is weakly constrained.
+
+The model (:class:`ConfidenceParams`, :func:`predict`) is a small message-passing network over the view
+graph: an input layer, ``R`` rounds of messages along the edges (mean over neighbours), a logistic output.
+It is trained by ``prago train-confidence`` (:mod:`prago_cli.lab.confidence_train`) on real graphs, exported
+both as TorchScript (golden reference) and as numpy arrays (``confidence.npz``), and evaluated here in numpy:
+no torch import, well under a millisecond on 8 images.
+
+Entry points: :func:`confidence_inputs`, :func:`predict`, :func:`load_params`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+CONFIDENCE_WARN_BELOW = 0.5  # the run summary warns about registered images under this confidence
+CONSISTENT_DEG = 3.0  # an edge (or a rotation cycle) within this many degrees agrees with the averaged rotations
+MAX_TRIANGLE_NEIGHBOURS = 16  # cycles through a camera: among its strongest edges only (bounded cost on large graphs)
+NODE_FEATURES = 18
+EDGE_FEATURES = 9
+WEIGHTS_FILE = "confidence.npz"
+
+
+@dataclass
+class ConfidenceInputs:
+    """One component's inputs. Shapes: ``node_x`` (n, NODE_FEATURES) float32; ``edge_index`` (E, 2) int64
+    local camera indices, ``i < j``; ``edge_x`` (E, EDGE_FEATURES) float32."""
+
+    node_x: np.ndarray
+    edge_index: np.ndarray
+    edge_x: np.ndarray
+
+
+def _angle_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angles of (..., 3, 3) matrices, degrees."""
+    c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def _lg(x, scale: float) -> np.ndarray:
+    return np.log1p(np.maximum(np.asarray(x, dtype=np.float64), 0.0)) / scale
+
+
+def confidence_inputs(
+    n: int,
+    edge_index: np.ndarray,
+    R_rel: np.ndarray,
+    support: np.ndarray,
+    tier: np.ndarray,
+    R_abs: np.ndarray,
+    centres: np.ndarray | None,
+    direction_edges: np.ndarray | None,
+    directions: np.ndarray | None,
+    outside_main_part: np.ndarray,
+    weakly_constrained: np.ndarray,
+) -> ConfidenceInputs:
+    """The confidence network's inputs for one component.
+
+    Args:
+        n: cameras in the component.
+        edge_index: (E, 2) local indices ``i < j`` of the pairs the rotation averaging used.
+        R_rel: (E, 3, 3) their ``cam2_from_cam1`` rotations (1 = i, 2 = j).
+        support: (E, 4) per pair: 5-point inliers, putative matches, matched boxes, median triangulation angle (deg).
+        tier: (E,) 0 = verified pair not selected as an edge, 1 = view-graph edge, 2 = attach-tier edge.
+        R_abs: (n, 3, 3) averaged ``cam_from_world`` rotations.
+        centres: (n, 3) camera centres from translation averaging, or None.
+        direction_edges: (D, 2) local pairs whose directions placed the centres, ``directions`` (D, 3) the unit
+            world directions of ``c_i - c_j``; None when there are none.
+        outside_main_part: (n,) bool, weakly_constrained: (n,) bool.
+    """
+    edge_index = np.asarray(edge_index, dtype=np.int64).reshape(-1, 2)
+    E = len(edge_index)
+    sup = np.asarray(support, dtype=np.float64).reshape(E, 4)
+    inl, nm, nb, tri = sup[:, 0], sup[:, 1], sup[:, 2], sup[:, 3]
+    ii, jj = edge_index[:, 0], edge_index[:, 1]
+    if E:
+        # residual of cam_j_from_cam_i against R_j R_i^T
+        res = _angle_deg(np.einsum("eba,ebc->eac", np.asarray(R_rel), R_abs[jj] @ np.transpose(R_abs[ii], (0, 2, 1))))
+    else:
+        res = np.zeros(0)
+    tres = np.full(E, np.nan)
+    if centres is not None and direction_edges is not None and len(direction_edges):
+        lookup = {(int(a), int(b)): k for k, (a, b) in enumerate(edge_index)}
+        d = centres[direction_edges[:, 0]] - centres[direction_edges[:, 1]]
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        ang = np.degrees(np.arccos(np.clip(np.sum(d * directions, axis=1), -1.0, 1.0)))
+        for (a, b), v in zip(direction_edges.tolist(), ang.tolist()):
+            k = lookup.get((min(a, b), max(a, b)))
+            if k is not None:
+                tres[k] = v
+    has_t = ~np.isnan(tres)
+    edge_x = np.stack([
+        _lg(inl, 5.0), inl / np.maximum(nm, 1.0), _lg(nb, 3.0), _lg(res, 3.0), _lg(tri, 3.0),
+        (tier == 1).astype(float), (tier == 2).astype(float), np.where(has_t, _lg(np.nan_to_num(tres), 3.0), 0.0), has_t.astype(float),
+    ], axis=1) if E else np.zeros((0, EDGE_FEATURES))
+
+    consistent = res < CONSISTENT_DEG
+    g_med = float(np.median(res)) if E else 0.0
+    g_frac = float(np.mean(consistent)) if E else 0.0
+    incident: list[list[int]] = [[] for _ in range(n)]
+    for k, (a, b) in enumerate(edge_index.tolist()):
+        incident[a].append(k)
+        incident[b].append(k)
+    cycles = _cycle_errors(n, edge_index, np.asarray(R_rel), inl, incident)
+    node_x = np.zeros((n, NODE_FEATURES))
+    for c in range(n):
+        ks = np.array(incident[c], dtype=np.int64)
+        f = node_x[c]
+        f[11], f[12], f[13] = n / 30.0, _lg(g_med, 3.0), g_frac
+        f[9], f[10] = float(outside_main_part[c]), float(weakly_constrained[c])
+        if len(ks) == 0:
+            f[4] = f[5] = _lg(180.0, 3.0)
+            f[14] = _lg(180.0, 3.0)
+            continue
+        w = inl[ks]
+        top = np.sort(w)[::-1]
+        f[0], f[1], f[2] = _lg(len(ks), 3.0), _lg(w.sum(), 7.0), _lg(top[0], 6.0)
+        f[3] = _lg(top[1] if len(top) > 1 else 0.0, 6.0)
+        r = res[ks]
+        f[4] = _lg(r.min(), 3.0)
+        o = np.argsort(r)
+        cw = np.cumsum(w[o])
+        f[5] = _lg(r[o][np.searchsorted(cw, 0.5 * cw[-1])] if cw[-1] > 0 else np.median(r), 3.0)
+        cons = consistent[ks]
+        f[6] = _lg(cons.sum(), 3.0)
+        f[7] = float(w[cons].sum() / w.sum()) if w.sum() > 0 else 0.0
+        f[8] = _lg(w[cons].sum(), 7.0)
+        cyc = cycles[c]
+        f[14] = _lg(min(cyc) if cyc else 180.0, 3.0)
+        f[15] = float(bool(cyc))
+        f[16] = _lg(sum(1 for x in cyc if x < CONSISTENT_DEG), 3.0)
+        t = tres[ks][has_t[ks]]
+        f[17] = _lg(np.median(t), 3.0) if len(t) else _lg(180.0, 3.0)
+    return ConfidenceInputs(node_x.astype(np.float32), edge_index, edge_x.astype(np.float32))
+
+
+def _cycle_errors(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inl: np.ndarray, incident: list[list[int]]) -> list[list[float]]:
+    """Per camera the rotation errors (deg) of the triangles through it, among its strongest
+    ``MAX_TRIANGLE_NEIGHBOURS`` edges."""
+    rel: dict[tuple[int, int], np.ndarray] = {}
+    for k, (a, b) in enumerate(edge_index.tolist()):
+        rel[(a, b)] = R_rel[k]  # cam_b_from_cam_a
+        rel[(b, a)] = R_rel[k].T
+    out: list[list[float]] = [[] for _ in range(n)]
+    for c in range(n):
+        ks = sorted(incident[c], key=lambda k: -inl[k])[:MAX_TRIANGLE_NEIGHBOURS]
+        nbrs = [int(edge_index[k, 1] if edge_index[k, 0] == c else edge_index[k, 0]) for k in ks]
+        for x in range(len(nbrs)):
+            for y in range(x + 1, len(nbrs)):
+                a, b = nbrs[x], nbrs[y]
+                if (a, b) in rel:  # c -> a -> b -> c
+                    loop = rel[(b, c)] @ rel[(a, b)] @ rel[(c, a)]
+                    out[c].append(float(_angle_deg(loop)))
+    return out
+
+
+# --------------------------------------------------------------------------------------------- the model
+
+
+@dataclass
+class ConfidenceParams:
+    """The exported network, as numpy arrays (names as in the TorchScript module's ``state_dict``).
+
+    ``w_in`` (F, H), ``b_in`` (H,); per round r: ``w_msg[r]`` (H + G, H), ``b_msg[r]`` (H,),
+    ``w_upd[r]`` (2H, H), ``b_upd[r]`` (H,); ``w_out`` (H,), ``b_out`` (); feature scaling ``mean_x``,
+    ``std_x`` (F,), ``mean_e``, ``std_e`` (G,)."""
+
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def rounds(self) -> int:
+        return sum(1 for k in self.arrays if k.startswith("w_msg."))
+
+
+def load_params(path: Path) -> ConfidenceParams:
+    with np.load(path, allow_pickle=False) as z:
+        return ConfidenceParams({k: np.asarray(z[k], dtype=np.float64) for k in z.files})
+
+
+def predict(params: ConfidenceParams, inputs: ConfidenceInputs) -> np.ndarray:
+    """(n,) probabilities that each camera's rotation error is under 5 deg (numpy float64 forward pass of
+    :class:`prago_cli.lab.confidence_train.ConfidenceNet`; golden-tested against its TorchScript export)."""
+    a = params.arrays
+    x = (inputs.node_x.astype(np.float64) - a["mean_x"]) / a["std_x"]
+    n = len(x)
+    e = (inputs.edge_x.astype(np.float64) - a["mean_e"]) / a["std_e"]
+    src = np.r_[inputs.edge_index[:, 0], inputs.edge_index[:, 1]].astype(np.int64)
+    dst = np.r_[inputs.edge_index[:, 1], inputs.edge_index[:, 0]].astype(np.int64)
+    ee = np.concatenate([e, e], axis=0)
+    deg = np.maximum(np.bincount(dst, minlength=n), 1).astype(np.float64)[:, None]
+    h = np.maximum(x @ a["w_in"] + a["b_in"], 0.0)
+    for r in range(params.rounds):
+        m = np.maximum(np.concatenate([h[src], ee], axis=1) @ a[f"w_msg.{r}"] + a[f"b_msg.{r}"], 0.0)
+        agg = np.zeros_like(h)
+        np.add.at(agg, dst, m)
+        h = np.maximum(np.concatenate([h, agg / deg], axis=1) @ a[f"w_upd.{r}"] + a[f"b_upd.{r}"], 0.0)
+    logit = h @ a["w_out"] + a["b_out"]
+    return 1.0 / (1.0 + np.exp(-logit))

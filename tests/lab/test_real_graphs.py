@@ -1,0 +1,100 @@
+"""``prago graphs`` on the shipped example (8 TUM images with ground truth and boxes): deterministic, cached,
+readable as PoserNet graphs, and holding the run's own poses."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from prago_cli.cli.app import main
+from prago_cli.lab.posernet_json import read_posernet_json
+from prago_cli.lab.real_graphs import covisibility, load_scene, sample_subsets
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "tum_fr3_office"
+
+
+def _graphs(tmp_path, out, *extra):
+    res = CliRunner().invoke(main, ["graphs", str(EXAMPLE), "--num-graphs", "3", "--size", "6", "-o", str(out),
+                                    "--cache", str(tmp_path / "cache"), "-q", *extra])
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("graphs")
+    report = _graphs(tmp, tmp / "a.json", "--workers", "1")
+    return tmp, report
+
+
+def test_same_file_twice_and_with_workers(built):
+    tmp, report = built
+    assert report["graphs"] == {"train": 3}
+    _graphs(tmp, tmp / "b.json", "--workers", "2")  # from the cache, in two processes
+    assert (tmp / "a.json").read_bytes() == (tmp / "b.json").read_bytes()
+    _graphs(tmp, tmp / "c.json", "--workers", "1", "--seed", "1")
+    assert (tmp / "a.json").read_bytes() != (tmp / "c.json").read_bytes()
+
+
+def test_graphs_hold_the_edges_and_the_run(built):
+    tmp, _ = built
+    graphs = read_posernet_json(tmp / "a.json")["train"]
+    scene = load_scene(EXAMPLE)
+    for g in graphs:
+        assert g.num_cameras == 6 and g.meta["scene"] == "tum_fr3_office"
+        names = g.meta["images"]
+        assert sorted(names) == names and set(names) <= {im.name for im in scene.images}
+        assert g.edges, "the example's pairs have matched boxes"
+        for e in g.edges:
+            assert e.num_matched_boxes > 0 and e.support["num_matched_boxes"] == e.num_matched_boxes
+            if e.status["feature_5pt"] == "ok" and e.support["num_inliers"] >= 30:  # strong pairs: close to the truth here
+                R = e.estimates["feature_5pt"].R @ e.ground_truth.R.T
+                assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) < 10.0
+        run = g.meta["run"]
+        assert len(run["rot_err_deg"]) == 6
+        for m in run["models"]:
+            assert len(m["node_x"]) == len(m["images"]) and all(run["model"][i] is not None for i in m["images"])
+        registered = [e for e in run["rot_err_deg"] if e is not None]
+        assert registered and np.median(registered) < 5.0
+
+
+def test_the_run_matches_prago_run_on_the_whole_example(tmp_path):
+    """All 8 images as one subset: the same view graph and rotations as ``prago run`` (SIFT only, classical),
+    whose pair seeds then use the same indices."""
+    from prago_cli.api import run as api_run
+    from prago_cli.lab.real_graphs import EvidenceCache, GraphsConfig, run_subset
+
+    cfg = GraphsConfig(size=8)
+    scene = load_scene(EXAMPLE)
+    cache = EvidenceCache(scene, cfg.run_config(), tmp_path)
+    subset = tuple(range(8))
+    cache.ensure([(a, b) for a in subset for b in subset if a < b])
+    mine = run_subset(cache.evidence(subset), scene.cam_from_world, cfg.run_config())
+    rc = cfg.run_config().replace(cameras={"camera_model": "PINHOLE", "camera_params": list(scene.cameras[0].params)}, networks={"confidence": "off"})
+    out = api_run(EXAMPLE / "images", EXAMPLE / "boxes.json", rc)
+    model = out.result.models[0]
+    from prago_cli.evaluation import evaluate
+
+    gt = {im.name: p for im, p in zip(scene.images, scene.cam_from_world)}
+    pred = {scene.images[k].name: model.cam_from_world[k] for k in model.image_ids}
+    theirs = evaluate(gt, pred, [im.name for im in scene.images])["per_image"]
+    for k, im in enumerate(scene.images):
+        if mine["model"][k] is None:
+            assert not theirs[im.name]["registered"]
+        else:
+            assert theirs[im.name]["registered"]
+            assert abs(mine["rot_err_deg"][k] - theirs[im.name]["rot_err_deg"]) < 1e-3
+
+
+def test_sampling_follows_covisibility():
+    scene = load_scene(EXAMPLE)
+    cov = covisibility(scene.cam_from_world, 60.0)
+    assert cov.shape == (8, 8) and not cov.diagonal().any() and (cov == cov.T).all()
+    subs = sample_subsets(cov, 5, 10, seed=3)
+    assert len(subs) == len(set(subs)) == 10 and subs == sample_subsets(cov, 5, 10, seed=3)
+    none = np.zeros_like(cov)
+    assert sample_subsets(none, 5, 3, seed=0) == []

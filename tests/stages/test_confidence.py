@@ -1,0 +1,90 @@
+"""The per-camera confidence: its inputs on exact synthetic graphs, the numpy forward pass against the torch
+module, and the shipped weights' golden outputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from prago_cli.stages.confidence import EDGE_FEATURES, NODE_FEATURES, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params, predict
+
+WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
+
+
+def _graph(n=5, wrong_edge=None, seed=0):
+    rng = np.random.default_rng(seed)
+    R = Rotation.random(n, random_state=seed).as_matrix()
+    edges = np.array([(i, j) for i in range(n) for j in range(i + 1, n)], dtype=np.int64)
+    rel = np.array([R[j] @ R[i].T for i, j in edges])
+    if wrong_edge is not None:
+        rel[wrong_edge] = Rotation.from_rotvec([0.0, 0.0, np.radians(40.0)]).as_matrix() @ rel[wrong_edge]
+    support = np.c_[rng.integers(50, 500, len(edges)), np.full(len(edges), 1000), rng.integers(3, 20, len(edges)), rng.uniform(2, 20, len(edges))]
+    centres = rng.normal(size=(n, 3))
+    dirs = centres[edges[:, 0]] - centres[edges[:, 1]]
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    return edges, rel, support.astype(float), R, centres, dirs
+
+
+def test_inputs_of_an_exact_graph():
+    edges, rel, support, R, centres, dirs = _graph()
+    ci = confidence_inputs(5, edges, rel, support, np.ones(len(edges), int), R, centres, edges, dirs, np.zeros(5, bool), np.zeros(5, bool))
+    assert ci.node_x.shape == (5, NODE_FEATURES) and ci.edge_x.shape == (len(edges), EDGE_FEATURES)
+    assert np.isfinite(ci.node_x).all() and np.isfinite(ci.edge_x).all()
+    assert np.allclose(ci.edge_x[:, 3], 0.0, atol=1e-3)  # rotation residuals
+    assert np.allclose(ci.edge_x[:, 7], 0.0, atol=1e-3) and (ci.edge_x[:, 8] == 1).all()  # direction residuals
+    assert np.allclose(ci.node_x[:, 7], 1.0)  # all support consistent
+    assert np.allclose(ci.node_x[:, 14], 0.0, atol=1e-3) and (ci.node_x[:, 15] == 1).all()  # exact cycles
+
+
+def test_a_wrong_edge_shows_in_its_cameras_inputs():
+    edges, rel, support, R, centres, dirs = _graph(wrong_edge=0)  # edge (0, 1) off by 40 degrees
+    ci = confidence_inputs(5, edges, rel, support, np.ones(len(edges), int), R, centres, edges, dirs, np.zeros(5, bool), np.zeros(5, bool))
+    assert ci.edge_x[0, 3] > np.log1p(30.0) / 3.0 and np.allclose(ci.edge_x[1:, 3], 0.0, atol=1e-3)
+    assert ci.node_x[0, 7] < 1.0 and ci.node_x[1, 7] < 1.0 and np.allclose(ci.node_x[2:, 7], 1.0)
+
+
+def test_a_camera_without_edges():
+    edges, rel, support, R, centres, dirs = _graph(n=3)
+    keep = [0]  # only (0, 1): camera 2 has no edge
+    ci = confidence_inputs(3, edges[keep], rel[keep], support[keep], np.ones(1, int), R, None, None, None, np.zeros(3, bool), np.zeros(3, bool))
+    assert ci.node_x[2, 0] == 0.0 and np.isfinite(ci.node_x).all()
+
+
+def test_numpy_forward_equals_torch():
+    torch = pytest.importorskip("torch")
+    from prago_cli.lab.confidence_train import ConfidenceTrainConfig, _golden_inputs, export_arrays, make_net
+
+    rng = np.random.default_rng(3)
+    net = make_net(ConfidenceTrainConfig(hidden=8, rounds=2), rng.normal(size=NODE_FEATURES), rng.uniform(0.5, 2, NODE_FEATURES),
+                   rng.normal(size=EDGE_FEATURES), rng.uniform(0.5, 2, EDGE_FEATURES)).eval()
+    x, ei, ex = _golden_inputs()
+    with torch.no_grad():
+        ref = net(x, ei, ex).numpy()
+    got = predict(ConfidenceParams(export_arrays(net)), ConfidenceInputs(x.numpy(), ei.numpy(), ex.numpy()))
+    assert np.allclose(got, ref, atol=1e-6)
+    scripted = torch.jit.script(net)
+    with torch.no_grad():
+        assert np.allclose(scripted(x, ei, ex).numpy(), ref, atol=1e-7)
+
+
+@pytest.mark.skipif(not (WEIGHTS / "confidence_v1.npz").is_file(), reason="no shipped confidence weights")
+def test_shipped_weights_golden_outputs():
+    from prago_cli.networks.weights import sha256
+
+    info = json.loads((WEIGHTS / "confidence_v1.json").read_text())
+    assert sha256(WEIGHTS / "confidence_v1.npz") == info["sha256"]["confidence_v1.npz"]
+    rng = np.random.default_rng(7)  # lab.confidence_train._golden_inputs, without torch
+    x = rng.uniform(0, 1, (4, NODE_FEATURES)).astype(np.float32)
+    ei = np.array([[0, 1], [0, 2], [1, 2], [2, 3]], dtype=np.int64)
+    ex = rng.uniform(0, 1, (4, EDGE_FEATURES)).astype(np.float32)
+    got = predict(load_params(WEIGHTS / "confidence_v1.npz"), ConfidenceInputs(x, ei, ex))
+    assert np.allclose(got, info["golden_output"], atol=2e-6)
+    torch = pytest.importorskip("torch")
+    module = torch.jit.load(str(WEIGHTS / "confidence_v1.pt"))
+    with torch.no_grad():
+        ref = module(torch.from_numpy(x), torch.from_numpy(ei), torch.from_numpy(ex)).numpy()
+    assert np.allclose(got, ref, atol=1e-6)
