@@ -214,8 +214,10 @@ def test_warning_names_the_images_under_the_threshold():
 
 @pytest.fixture()
 def fake_run(example_output, monkeypatch):
-    """``prago run`` returns the example's result with these confidences (model 0, by image name) at once."""
+    """``prago run`` returns the example's result with these confidences (model 0, by image name) at once, and
+    the warning the pipeline gives for them."""
     from prago_cli import api
+    from prago_cli.pipeline import _confidence_warnings
     from prago_cli.report import run_summary
 
     done, _ = example_output
@@ -226,7 +228,9 @@ def fake_run(example_output, monkeypatch):
         m = dataclasses.replace(result.models[0])
         names = [im.name for im in result.images]
         m.confidence = {names.index(n): c for n, c in holder["values"].items()}
-        result = dataclasses.replace(result, models=[m, *result.models[1:]], warnings=list(result.warnings))
+        models = [m, *result.models[1:]]
+        result = dataclasses.replace(result, models=models, warnings=[w for w in result.warnings if "confidence under" not in w]
+                                     + _confidence_warnings(models, result.images))
         return api.RunOutput(result=result, reconstructions=done.reconstructions, summary=run_summary(result))
 
     monkeypatch.setattr(api, "run", fake)

@@ -26,7 +26,7 @@ from prago_cli.io.cameras import resolve_cameras
 from prago_cli.io.images import check_image_file, list_images
 from prago_cli.networks.guard import check_refined, choose_rotations, resolve_networks
 from prago_cli.stages.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
-from prago_cli.stages.confidence import ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params, predict
+from prago_cli.stages.confidence import CONFIDENCE_WARN_BELOW, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params, predict
 from prago_cli.stages.rotation_averaging import average_rotations, matches_explained_score
 from prago_cli.stages.translation_averaging import position_cameras, weakly_constrained
 from prago_cli.stages.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
@@ -190,7 +190,7 @@ def reconstruct_component(
     cfg: RunConfig,
     timer: _Timer,
     nets: dict | None = None,
-    confidence: ConfidenceParams | None = None,
+    confidence: "ConfidenceParams | ConfidenceWeights | None" = None,
 ) -> ModelResult:
     """:func:`pose_component`, the confidence and triangulation of one connected component (global image indices)."""
     poses = pose_component(component, graph, ev, cfg, timer, nets)
@@ -199,8 +199,10 @@ def reconstruct_component(
     graph_edges = [e for e in graph.edges if e[0] in comp and e[1] in comp]
     conf: dict[int, float] = {}
     if confidence is not None:
-        with timer.stage("confidence"):
-            conf = {g: float(p) for g, p in zip(component, predict(confidence, poses.confidence_inputs))}
+        with timer.stage("confidence"):  # the first component's also reads the weights
+            params = confidence.get() if isinstance(confidence, ConfidenceWeights) else confidence
+            if params is not None:
+                conf = {g: float(p) for g, p in zip(component, predict(params, poses.confidence_inputs))}
     with timer.stage("triangulation"):
         seeds = {e: ev.pairs[e].inlier_matches for e in graph_edges}
         seeds.update({e: m for e, m in pos.inliers.items() if e not in seeds})
@@ -258,6 +260,7 @@ def run(
 def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress | None, preload, t_start: float) -> RunResult:
     """The stages in order (see the module docstring); :func:`run` owns the networks' loader."""
     timer = _Timer(progress)
+    confidence = ConfidenceWeights(cfg)
     with timer.stage("inputs"):
         images, boxes_by_index, cameras, warnings = _read_inputs(images_dir, boxes_path, cfg)
     boxes, active, left_out = _images_with_boxes(images, boxes_by_index, boxes_path)
@@ -276,17 +279,15 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
             counts["refinement"] = _refine_pairs(ev, graph, nets, cfg)
     if not graph.components:
         raise _no_edge_error(cfg, counts, images_dir)
-    with timer.stage("confidence"):
-        confidence, conf_note = _confidence_params(cfg)
-    warnings += conf_note
-    counts["networks"]["confidence"] = confidence is not None
     models = [reconstruct_component(comp, graph, ev, cfg, timer, nets, confidence) for comp in graph.components]
+    warnings += confidence.notes
+    counts["networks"]["confidence"] = confidence.params is not None
     cameras = ev.cameras
     if cfg.bundle_adjust.enabled:
         with timer.stage("bundle_adjustment"):
             models, cameras = _bundle_adjust(models, images, ev, cfg)
     models.sort(key=lambda m: (-len(m.image_ids), m.image_ids[0]))
-    warnings += _rough_warnings(models, images, cfg)
+    warnings += _rough_warnings(models, images, cfg) + _confidence_warnings(models, images)
     _final_counts(counts, models, timer, preload, t_start)
     if preload is not None:
         warnings += preload.notes  # e.g. the worker process failed and the networks ran here instead
@@ -294,25 +295,34 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
                      stats=counts, timings=timer.timings, config=cfg.to_dict(), warnings=warnings)
 
 
-def _confidence_params(cfg: RunConfig) -> tuple[ConfidenceParams | None, list[str]]:
-    """The confidence network's weights (numpy), or None with ``networks.confidence=off`` or, under ``auto``,
-    when none are found. ``on`` without weights is an error (exit code 6)."""
-    from prago_cli.errors import WeightsError
-    from prago_cli.networks.weights import find_confidence_weights
+class ConfidenceWeights:
+    """The confidence network's weights: found when the run starts (``networks.confidence=on`` without them is
+    an error, exit code 6, before any work), read when the first component needs them. Under ``auto`` a run
+    without weights, or with an unreadable file (a note in ``notes``), has no confidence; ``off`` never looks."""
 
-    if cfg.networks.confidence == "off":
-        return None, []
-    path = find_confidence_weights(cfg.networks.weights_dir)
-    if path is None:
-        if cfg.networks.confidence == "on":
+    def __init__(self, cfg: RunConfig):
+        from prago_cli.errors import WeightsError
+        from prago_cli.networks.weights import find_confidence_weights
+
+        self.params: ConfidenceParams | None = None
+        self.notes: list[str] = []
+        self.strict = cfg.networks.confidence == "on"
+        self.path = None if cfg.networks.confidence == "off" else find_confidence_weights(cfg.networks.weights_dir)
+        if self.path is None and self.strict:
             raise WeightsError("no confidence weights (confidence_v1.npz) in the weights folders; prago info lists them")
-        return None, []
-    try:
-        return load_params(path), []
-    except Exception as err:  # noqa: BLE001 - a damaged file: the run goes on without the confidence
-        if cfg.networks.confidence == "on":
-            raise WeightsError(f"cannot read the confidence weights: {err}", path=path) from err
-        return None, [f"confidence weights unreadable ({path}: {type(err).__name__}); no per-camera confidence"]
+
+    def get(self) -> ConfidenceParams | None:
+        if self.params is None and self.path is not None:
+            try:
+                self.params = load_params(self.path)
+            except Exception as err:  # noqa: BLE001 - a damaged file: the run goes on without the confidence
+                from prago_cli.errors import WeightsError
+
+                if self.strict:
+                    raise WeightsError(f"cannot read the confidence weights: {err}", path=self.path) from err
+                self.notes.append(f"confidence weights unreadable ({self.path}: {type(err).__name__}); no per-camera confidence")
+                self.path = None
+        return self.params
 
 
 def _read_inputs(images_dir: Path, boxes_path: Path, cfg: RunConfig):
@@ -405,6 +415,15 @@ def _rough_warnings(models: list[ModelResult], images: list[ImageInfo], cfg: Run
                 f"{cfg.view_graph.attach_min_inliers}-{cfg.two_view.min_inliers - 1} 5-point inliers, so their poses are rough "
                 f"({shown}; roughly_registered_images in prago_run.json; --attach-min-inliers 0 leaves them out)")
     return out
+
+
+def _confidence_warnings(models: list[ModelResult], images: list[ImageInfo]) -> list[str]:
+    """One warning naming the registered images whose confidence is under ``CONFIDENCE_WARN_BELOW``."""
+    from prago_cli.report import low_confidence_warning
+
+    confs = {images[k].name: c for m in models for k, c in m.confidence.items()}
+    w = low_confidence_warning(confs, CONFIDENCE_WARN_BELOW)
+    return [w] if w else []
 
 
 def _final_counts(counts: dict, models: list[ModelResult], timer: _Timer, preload, t_start: float) -> None:

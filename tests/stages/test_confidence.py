@@ -56,12 +56,12 @@ def test_a_camera_without_edges():
 
 def test_numpy_forward_equals_torch():
     torch = pytest.importorskip("torch")
-    from prago_cli.lab.confidence_train import ConfidenceTrainConfig, _golden_inputs, export_arrays, make_net
+    from prago_cli.lab.confidence_train import ConfidenceTrainConfig, export_arrays, golden_inputs, make_net
 
     rng = np.random.default_rng(3)
     net = make_net(ConfidenceTrainConfig(hidden=8, rounds=2), rng.normal(size=NODE_FEATURES), rng.uniform(0.5, 2, NODE_FEATURES),
                    rng.normal(size=EDGE_FEATURES), rng.uniform(0.5, 2, EDGE_FEATURES)).eval()
-    x, ei, ex = _golden_inputs()
+    x, ei, ex = (torch.from_numpy(a) for a in golden_inputs(export_arrays(net)))
     with torch.no_grad():
         ref = net(x, ei, ex).numpy()
     got = predict(ConfidenceParams(export_arrays(net)), ConfidenceInputs(x.numpy(), ei.numpy(), ex.numpy()))
@@ -77,14 +77,42 @@ def test_shipped_weights_golden_outputs():
 
     info = json.loads((WEIGHTS / "confidence_v1.json").read_text())
     assert sha256(WEIGHTS / "confidence_v1.npz") == info["sha256"]["confidence_v1.npz"]
-    rng = np.random.default_rng(7)  # lab.confidence_train._golden_inputs, without torch
-    x = rng.uniform(0, 1, (4, NODE_FEATURES)).astype(np.float32)
+    params = load_params(WEIGHTS / "confidence_v1.npz")
+    a = params.arrays
+    rng = np.random.default_rng(7)  # lab.confidence_train.golden_inputs, without torch
+    x = (a["mean_x"] + a["std_x"] * rng.normal(size=(4, NODE_FEATURES))).astype(np.float32)
     ei = np.array([[0, 1], [0, 2], [1, 2], [2, 3]], dtype=np.int64)
-    ex = rng.uniform(0, 1, (4, EDGE_FEATURES)).astype(np.float32)
-    got = predict(load_params(WEIGHTS / "confidence_v1.npz"), ConfidenceInputs(x, ei, ex))
+    ex = (a["mean_e"] + a["std_e"] * rng.normal(size=(4, EDGE_FEATURES))).astype(np.float32)
+    got = predict(params, ConfidenceInputs(x, ei, ex))
     assert np.allclose(got, info["golden_output"], atol=2e-6)
     torch = pytest.importorskip("torch")
     module = torch.jit.load(str(WEIGHTS / "confidence_v1.pt"))
     with torch.no_grad():
         ref = module(torch.from_numpy(x), torch.from_numpy(ei), torch.from_numpy(ex)).numpy()
     assert np.allclose(got, ref, atol=1e-6)
+
+
+@pytest.mark.skipif(not (WEIGHTS / "confidence_v1.npz").is_file(), reason="no shipped confidence weights")
+def test_prago_run_writes_confidences_without_importing_torch(tmp_path):
+    import subprocess
+    import sys
+
+    example = Path(__file__).resolve().parents[2] / "examples" / "tum_fr3_office"
+    script = ("import sys\nfrom prago_cli.cli import main\ntry:\n    main([*sys.argv[1:]], standalone_mode=False)\nfinally:\n"
+              "    print('TORCH' if 'torch' in sys.modules else 'NO_TORCH', file=sys.stderr)\n")
+    args = [str(example / "images"), str(example / "boxes.json"), "--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6", "-q",
+            "--no-refine", "--rotation-averaging", "irls"]
+    proc = subprocess.run([sys.executable, "-c", script, "run", *args, "-o", str(tmp_path / "a")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "NO_TORCH" in proc.stderr  # the classical path with the confidence: numpy only
+    summary = json.loads((tmp_path / "a" / "prago_run.json").read_text())
+    confs = {n: v["confidence"] for n, v in summary["images"].items() if v["model"] is not None}
+    assert len(confs) == summary["num_registered"] == 8 and all(0.0 <= c <= 1.0 for c in confs.values())
+    assert summary["stats"]["networks"]["confidence"] is True and "confidence" in summary["timings_s"]
+    proc = subprocess.run([sys.executable, "-m", "prago_cli", "run", *args, "-o", str(tmp_path / "b"), "--set", "networks.confidence=off"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    off = json.loads((tmp_path / "b" / "prago_run.json").read_text())
+    assert all("confidence" not in v for v in off["images"].values()) and off["stats"]["networks"]["confidence"] is False
+    for f in ("cameras.bin", "images.bin", "points3D.bin"):  # the confidence changes no pose
+        assert (tmp_path / "a" / "0" / f).read_bytes() == (tmp_path / "b" / "0" / f).read_bytes()

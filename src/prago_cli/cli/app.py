@@ -181,7 +181,6 @@ def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose
     with ProgressUI(not quiet and sys.stderr.isatty()) as progress:
         done = run(images, boxes, cfg, progress=progress, preload=loader)
     done.result.warnings[:0] = list(stale)
-    done.result.warnings += _confidence_warnings(done.summary)
     if not quiet:
         for w in done.result.warnings:
             out.print(f"[yellow]warning:[/] {escape(w)}", soft_wrap=True)
@@ -197,16 +196,6 @@ def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose
     finally:
         release_signals(deferred)
     return done.summary
-
-
-def _confidence_warnings(summary: dict) -> list[str]:
-    """The warning (kept with the run's, so prago_run.json holds it too) for registered images whose
-    confidence is under ``CONFIDENCE_WARN_BELOW``."""
-    from prago_cli.report import image_confidences, low_confidence_warning
-    from prago_cli.stages.confidence import CONFIDENCE_WARN_BELOW
-
-    w = low_confidence_warning(image_confidences(summary.get("images") or {}), CONFIDENCE_WARN_BELOW)
-    return [w] if w else []
 
 
 def _render_run(console, result, summary: dict, output: Path, verbose: int) -> None:

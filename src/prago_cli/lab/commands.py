@@ -78,6 +78,7 @@ def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, oracl
 @click.option("--subsets", is_flag=True, help="Each scene's subsets.json instead of sampled subsets.")
 @click.option("--size", type=click.IntRange(5, 30), default=8, show_default=True, help="Images per graph.")
 @click.option("--num-graphs", type=click.IntRange(1), default=400, show_default=True, help="Sampled graphs per scene.")
+@click.option("--scene-graphs", "scene_counts", multiple=True, metavar="SCENE=N", help="Sampled graphs for one scene (repeatable; default --num-graphs).")
 @click.option("--max-view-angle", type=click.FloatRange(0, 180, min_open=True), default=60.0, show_default=True,
               help="Covisible: ground-truth viewing directions within this angle (degrees).")
 @click.option("--test-scenes", default="", help="Comma-separated scene names whose graphs go to the test split (leave-one-scene-out).")
@@ -88,18 +89,25 @@ def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, oracl
 @click.option("--no-run", is_flag=True, help="Graphs only: not the run's poses, errors and confidence inputs (much faster).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("-q", "--quiet", is_flag=True)
-def graphs_cmd(scenes, output, boxes_dir, subsets, size, num_graphs, max_view_angle, test_scenes, cache_dir, seed, workers, no_run, overwrite, quiet) -> None:
+def graphs_cmd(scenes, output, boxes_dir, subsets, size, num_graphs, scene_counts, max_view_angle, test_scenes, cache_dir, seed, workers, no_run, overwrite, quiet) -> None:
     """Real view graphs from SCENES (folders with images/, gt/ and boxes), built by prago run's own stages."""
     try:
         from prago_cli.lab.real_graphs import GraphsConfig, SceneSpec, build_graphs
 
         test = {t for t in test_scenes.split(",") if t}
+        counts = {}
+        for item in scene_counts:
+            name, sep, n = item.partition("=")
+            if not sep or not n.isdigit() or int(n) < 1:
+                raise click.BadParameter(f"{item!r} is not SCENE=N with N >= 1", param_hint="--scene-graphs")
+            counts[name] = int(n)
         specs = [SceneSpec(Path(s), boxes=(boxes_dir / f"{Path(s).name}.json") if boxes_dir else None,
-                           subsets=(Path(s) / "subsets.json") if subsets else None, split="test" if Path(s).name in test else "train")
+                           subsets=(Path(s) / "subsets.json") if subsets else None, split="test" if Path(s).name in test else "train",
+                           num_graphs=counts.get(Path(s).name))
                  for s in scenes]
-        unknown = test - {Path(s).name for s in scenes}
+        unknown = (test | set(counts)) - {Path(s).name for s in scenes}
         if unknown:
-            raise click.BadParameter(f"not among the scenes: {', '.join(sorted(unknown))}", param_hint="--test-scenes")
+            raise click.BadParameter(f"not among the scenes: {', '.join(sorted(unknown))}", param_hint="--test-scenes / --scene-graphs")
         cfg = GraphsConfig(size=size, num_graphs=num_graphs, max_view_angle_deg=max_view_angle, seed=seed, run=not no_run)
         log = (lambda *a: None) if quiet else (lambda stage, done, total: _console().print(f"{stage}: {done}/{total}", markup=False)
                                                 if done == total or done % 100 == 0 else None)
@@ -118,7 +126,7 @@ def graphs_cmd(scenes, output, boxes_dir, subsets, size, num_graphs, max_view_an
 @click.option("--dev", "dev_graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
               help="Graphs of scenes never trained on (prago graphs --subsets on the dev sets): metrics only.")
 @click.option("--config", "config_path", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
-              help="JSON ConfidenceTrainConfig (default: the defaults; the shipped weights record theirs).")
+              help="JSON ConfidenceTrainConfig fields, plus \"commands\" for the card (the shipped one: weights/confidence_config.json).")
 @click.option("--no-loso", is_flag=True, help="Skip the leave-one-scene-out folds (the final model only).")
 @click.option("-q", "--quiet", is_flag=True)
 def train_confidence_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet) -> None:
@@ -126,9 +134,11 @@ def train_confidence_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet
     try:
         from prago_cli.lab.confidence_train import ConfidenceTrainConfig, train_and_evaluate
 
-        cfg = ConfidenceTrainConfig(**json.loads(Path(config_path).read_text())) if config_path else ConfidenceTrainConfig()
+        raw = json.loads(Path(config_path).read_text()) if config_path else {}
+        commands = raw.pop("commands", [])  # how the graphs and these weights were made (for the card)
+        cfg = ConfidenceTrainConfig(**raw)
         log = (lambda m: None) if quiet else (lambda m: _console().print(m, markup=False))
-        info = train_and_evaluate(graphs, output, cfg, dev_graphs, loso=not no_loso, log=log)
+        info = train_and_evaluate(graphs, output, cfg, dev_graphs, loso=not no_loso, log=log, commands=commands)
     except Exception as err:  # noqa: BLE001
         fail(err)
         return

@@ -199,27 +199,15 @@ def leave_one_scene_out(samples: list[Sample], cfg: ConfidenceTrainConfig, log=N
 
 
 def metrics(scores: np.ndarray, labels: np.ndarray, bins: int = 10) -> dict:
-    """AUROC (Mann-Whitney, ties averaged; None with one class), expected calibration error over ``bins``
-    equal-width bins, and the reliability diagram's bins."""
-    from scipy.stats import rankdata
+    """AUROC and expected calibration error (``prago eval``'s :func:`~prago_cli.evaluation.auroc` and
+    :func:`~prago_cli.evaluation.calibration`) and the reliability diagram's non-empty bins."""
+    from prago_cli.evaluation import auroc, calibration
 
     s, y = np.asarray(scores, float), np.asarray(labels, float) > 0.5
-    pos, neg = int(y.sum()), int((~y).sum())
-    auroc = None
-    if pos and neg:
-        r = rankdata(s)
-        auroc = float((r[y].sum() - pos * (pos + 1) / 2) / (pos * neg))
-    edges = np.linspace(0.0, 1.0, bins + 1)
-    which = np.clip(np.digitize(s, edges[1:-1]), 0, bins - 1)
-    table, ece = [], 0.0
-    for b in range(bins):
-        m = which == b
-        if m.any():
-            conf, acc = float(s[m].mean()), float(y[m].mean())
-            ece += m.sum() / len(s) * abs(conf - acc)
-            table.append({"bin": [round(edges[b], 2), round(edges[b + 1], 2)], "count": int(m.sum()), "mean_confidence": round(conf, 4),
-                          "fraction_under_5_deg": round(acc, 4)})
-    return {"num_cameras": int(len(s)), "num_under_5_deg": pos, "auroc": auroc, "ece": float(ece) if len(s) else None, "reliability": table}
+    cal = calibration(s, y, bins)
+    table = [{"bin": [round(b["lo"], 2), round(b["hi"], 2)], "count": b["count"], "mean_confidence": round(b["mean_confidence"], 4),
+              "fraction_under_5_deg": round(b["frequency"], 4)} for b in cal["bins"] if b["count"]]
+    return {"num_cameras": int(len(s)), "num_under_5_deg": int(y.sum()), "auroc": auroc(s, y), "ece": cal["ece"], "reliability": table}
 
 
 def export(net, out_dir: Path, cfg: ConfidenceTrainConfig, extra: dict | None = None) -> dict:
@@ -241,7 +229,7 @@ def export(net, out_dir: Path, cfg: ConfidenceTrainConfig, extra: dict | None = 
 
 
 def train_and_evaluate(graphs: Path, out_dir: Path, cfg: ConfidenceTrainConfig, dev_graphs: Path | None = None,
-                       loso: bool = True, log: Callable[[str], None] | None = None) -> dict:
+                       loso: bool = True, log: Callable[[str], None] | None = None, commands: list[str] | None = None) -> dict:
     """Leave-one-scene-out metrics on ``graphs`` (per scene group and pooled), the final model trained on all of
     them, exported to ``out_dir``, and its metrics on ``dev_graphs`` (scenes never trained on). Returns the card's
     numbers (also written to ``confidence_v1.json``)."""
@@ -250,7 +238,7 @@ def train_and_evaluate(graphs: Path, out_dir: Path, cfg: ConfidenceTrainConfig, 
         from prago_cli.errors import InputError
 
         raise InputError("no graph with a run (prago graphs writes prago_meta.run)", path=graphs)
-    result: dict = {"data": {"graphs_file": Path(graphs).name, "num_models": len(samples),
+    result: dict = {"commands": list(commands or []), "data": {"graphs_file": Path(graphs).name, "num_models": len(samples),
                              "num_cameras": int(sum(len(s.label) for s in samples)),
                              "scenes": sorted({s.scene for s in samples})}}
     if loso:
@@ -276,17 +264,56 @@ def train_and_evaluate(graphs: Path, out_dir: Path, cfg: ConfidenceTrainConfig, 
             per[sc] = metrics(predict_samples(net, sub), np.concatenate([s.label for s in sub]))
         result["dev_graphs"] = {"file": Path(dev_graphs).name, "per_scene": per,
                                 "pooled": metrics(predict_samples(net, dev), np.concatenate([s.label for s in dev]))}
-    golden = _golden_inputs()
+    x, ei, ex = golden_inputs(export_arrays(net))
     with torch.no_grad():
-        result["golden_output"] = [round(float(v), 6) for v in net(*golden)]
+        result["golden_output"] = [round(float(v), 6) for v in net(torch.from_numpy(x), torch.from_numpy(ei), torch.from_numpy(ex))]
     info = export(net, out_dir, cfg, result)
+    (Path(out_dir) / "CONFIDENCE.md").write_text(card(info))
     return info
 
 
-def _golden_inputs():
-    """A fixed 4-camera input (the golden test's): seeded random features on a graph with a triangle and a pendant camera."""
+def _table(rows: dict[str, dict]) -> list[str]:
+    out = ["| cameras of | cameras | under 5 deg | AUROC | ECE |", "|---|---:|---:|---:|---:|"]
+    for name, m in rows.items():
+        au = "-" if m["auroc"] is None else f"{m['auroc']:.3f}"
+        ece = "-" if m["ece"] is None else f"{m['ece']:.3f}"
+        out.append(f"| {name} | {m['num_cameras']} | {100.0 * m['num_under_5_deg'] / max(m['num_cameras'], 1):.1f} % | {au} | {ece} |")
+    return out
+
+
+def card(info: dict) -> str:
+    """The weights card (markdown) of an export's ``confidence_v1.json``."""
+    d = info["data"]
+    lines = ["# Per-camera confidence weights (confidence_v1)", "",
+             "P(rotation error < 5 deg) for every registered image of `prago run`, a message-passing network over the view",
+             "graph (`prago_cli.stages.confidence`; numpy at run time, `confidence_v1.pt` is the TorchScript reference).", "",
+             "## Data and terms", "",
+             f"Trained on `{d['graphs_file']}`: {d['num_models']} models, {d['num_cameras']} cameras, from the real_train scenes "
+             f"{', '.join(d['scenes'])} of `../shared/data/real_train` (research and non-commercial terms: **these weights were trained "
+             "on non-commercial data** and inherit its terms; the data is not in this repository).", "",
+             "## Reproduce", "", "```bash", *info.get("commands", ["prago train-confidence GRAPHS -o weights --dev DEV"]), "```", "",
+             "## Config", "", "```json", json.dumps(info["config"], indent=1), "```", ""]
+    if "leave_one_scene_out" in info:
+        lo = info["leave_one_scene_out"]
+        lines += ["## Leave-one-scene-out (each group scored by a model trained on the others)", "",
+                  *_table({**{f"{k} (held out)": v for k, v in lo["per_scene"].items()}, "pooled": lo["pooled"]}), ""]
+        lines += ["Reliability diagram, pooled held-out cameras:", "", "| confidence bin | cameras | mean confidence | fraction under 5 deg |", "|---|---:|---:|---:|"]
+        lines += [f"| {b['bin'][0]:.1f}-{b['bin'][1]:.1f} | {b['count']} | {b['mean_confidence']:.3f} | {b['fraction_under_5_deg']:.3f} |" for b in lo["pooled"]["reliability"]]
+        lines.append("")
+    if "dev_graphs" in info:
+        dv = info["dev_graphs"]
+        lines += ["## Dev sets (never trained on; graphs of their subsets.json, SIFT-only runs)", "",
+                  *_table({**dv["per_scene"], "pooled": dv["pooled"]}), ""]
+    lines += ["## Files", "", *[f"- `{k}`: sha256 `{v}`" for k, v in info["sha256"].items()],
+              f"- golden output (`golden_inputs`): {info['golden_output']}", ""]
+    return "\n".join(lines)
+
+
+def golden_inputs(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The golden test's fixed input for weights ``arrays`` (:func:`export_arrays`): 4 cameras, a triangle and a
+    pendant camera, features drawn (seed 7) around the weights' own feature means, so the outputs are in range."""
     rng = np.random.default_rng(7)
-    x = torch.from_numpy(rng.uniform(0, 1, (4, NODE_FEATURES)).astype(np.float32))
-    ei = torch.tensor([[0, 1], [0, 2], [1, 2], [2, 3]], dtype=torch.int64)
-    ex = torch.from_numpy(rng.uniform(0, 1, (4, EDGE_FEATURES)).astype(np.float32))
+    x = (arrays["mean_x"] + arrays["std_x"] * rng.normal(size=(4, NODE_FEATURES))).astype(np.float32)
+    ei = np.array([[0, 1], [0, 2], [1, 2], [2, 3]], dtype=np.int64)
+    ex = (arrays["mean_e"] + arrays["std_e"] * rng.normal(size=(4, EDGE_FEATURES))).astype(np.float32)
     return x, ei, ex

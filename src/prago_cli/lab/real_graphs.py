@@ -350,6 +350,7 @@ class SceneSpec:
     subsets: Path | None = None  # a subsets.json: its subsets instead of sampled ones
     name: str | None = None
     split: str = "train"
+    num_graphs: int | None = None  # this scene's count (default: GraphsConfig.num_graphs)
 
 
 @dataclass
@@ -366,7 +367,8 @@ def scene_graphs(spec: SceneSpec, cfg: GraphsConfig, cache_dir: Path | None, pro
     if spec.subsets is not None:
         named = subsets_from_file(spec.subsets, scene)
     else:
-        sampled = sample_subsets(covisibility(scene.cam_from_world, cfg.max_view_angle_deg), cfg.size, cfg.num_graphs, cfg.seed)
+        count = spec.num_graphs if spec.num_graphs is not None else cfg.num_graphs
+        sampled = sample_subsets(covisibility(scene.cam_from_world, cfg.max_view_angle_deg), cfg.size, count, cfg.seed)
         named = [(f"s{k:05d}", s) for k, s in enumerate(sampled)]
     cache = EvidenceCache(scene, rcfg, cache_dir)
     cache.ensure([(a, b) for _, s in named for ai, a in enumerate(s) for b in s[ai + 1 :]], progress)
@@ -454,6 +456,6 @@ def build_graphs(specs: list[SceneSpec], out: Path, cfg: GraphsConfig = GraphsCo
                 yield from scene_graphs(spec, cfg, cache_dir, progress, report, workers)
 
     header = {"generator": "prago graphs", "config": dataclasses.asdict(cfg), "run_config": cfg.run_config().to_dict(),
-              "scenes": [{"name": s.name or Path(s.root).name, "split": s.split, "subsets": str(s.subsets) if s.subsets else None} for s in specs]}
+              "scenes": [{"name": s.name or Path(s.root).name, "split": s.split, "subsets": str(s.subsets) if s.subsets else None, "num_graphs": s.num_graphs} for s in specs]}
     report.counts = write_posernet_json(Path(out), {sp: gen(sp) for sp in splits}, header=header, overwrite=overwrite)
     return report
