@@ -98,3 +98,14 @@ def test_sampling_follows_covisibility():
     assert len(subs) == len(set(subs)) == 10 and subs == sample_subsets(cov, 5, 10, seed=3)
     none = np.zeros_like(cov)
     assert sample_subsets(none, 5, 3, seed=0) == []
+
+
+def test_test_scenes_split_and_train_refuses_an_empty_split(built):
+    tmp, _ = built
+    report = _graphs(tmp, tmp / "t.json", "--workers", "1", "--test-scenes", "tum_fr3_office")
+    assert report["graphs"] == {"test": 3}
+    res = CliRunner().invoke(main, ["train", "--train-data", str(tmp / "t.json"), "--val-data", str(tmp / "t.json"),
+                                    "--workdir", str(tmp / "w"), "-q"])
+    assert res.exit_code == 3 and "no usable graph in its 'train' split" in res.stderr
+    bad = CliRunner().invoke(main, ["graphs", str(EXAMPLE), "-o", str(tmp / "x.json"), "--scene-graphs", "nosuch=3", "-q"])
+    assert bad.exit_code == 2 and "not among the scenes" in bad.stderr and not (tmp / "x.json").exists()

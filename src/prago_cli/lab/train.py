@@ -132,6 +132,11 @@ def run_training(
     train = load_samples(train_file, "train", cfg.train_graphs)
     val = load_samples(val_file, "test", cfg.val_graphs)
     log(f"{len(train)} training graphs, {len(val)} validation graphs ({time.time() - t0:.0f} s)")
+    for data, split, path in ((train, "train", train_file), (val, "test", val_file)):
+        if not data:  # training on nothing gives NaN losses, not an error
+            from prago_cli.errors import InputError
+
+            raise InputError(f"no usable graph in its {split!r} split (prago graphs --test-scenes puts scenes in 'test')", path=path)
     _set_seed(cfg.seed)
     nets = {"refine": RefineNet(cfg.refine_hidden, max_delta=cfg.refine_max_delta), "rago": RagoNet(cfg.rago_hidden)}
     history: dict = {"config": cfg.to_dict(), "stages": {}}
