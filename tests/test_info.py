@@ -156,3 +156,10 @@ def test_the_shipped_manifest_format_is_read_and_checked(monkeypatch, tmp_path):
     f = folder / "prago_rago_v1.pt"
     f.write_bytes(f.read_bytes()[:-1] + b"x")
     assert info.find_weights()["status"] == "mismatch"
+
+
+def test_info_reports_the_confidence_weights():
+    from prago_cli.info import confidence_weights
+
+    c = confidence_weights()
+    assert c["ok"] and c["file"].endswith("confidence_v1.npz") and len(c["sha256"]) == 64

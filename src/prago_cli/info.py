@@ -40,6 +40,7 @@ def collect_info() -> dict[str, Any]:
         "executable": sys.executable,
         "versions": versions(),
         "weights": find_weights(),
+        "confidence": confidence_weights(),
         "colmap": colmap_binary(),
         "threads": threads(),
     }
@@ -72,6 +73,23 @@ def find_weights() -> dict[str, Any]:
         if manifest_path.is_file():
             return {**base, **_check_manifest(origin, folder, manifest_path)}
     return {**base, "status": "none found", "dir": None, "entries": [], "card": None}
+
+
+def confidence_weights() -> dict[str, Any]:
+    """The per-camera confidence's numpy weights that ``prago run`` would read: path, SHA-256 and whether it
+    equals the one recorded in ``confidence_v1.json`` beside it (None where there is none)."""
+    from prago_cli.networks.weights import find_confidence_weights, sha256
+
+    path = find_confidence_weights()
+    if path is None:
+        return {"file": None, "sha256": None, "ok": False, "problem": "none found (prago run writes no confidence)"}
+    digest = sha256(path)
+    try:
+        recorded = json.loads((path.parent / "confidence_v1.json").read_text())["sha256"][path.name]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {"file": str(path), "sha256": digest, "ok": False, "problem": "no readable confidence_v1.json beside it"}
+    ok = digest == recorded
+    return {"file": str(path), "sha256": digest, "ok": ok, "problem": None if ok else "sha256 differs from confidence_v1.json"}
 
 
 def _check_manifest(origin: str, folder: Path, manifest_path: Path) -> dict[str, Any]:
