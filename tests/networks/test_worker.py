@@ -166,7 +166,7 @@ def test_prago_run_through_the_worker_writes_the_in_process_model(tmp_path):
     for f in sorted(p.name for p in (here / "0").iterdir()):
         assert (fresh / "0" / f).read_bytes() == (here / "0" / f).read_bytes(), f
     report = json.loads((fresh / "prago_run.json").read_text())
-    assert report["stats"]["networks"] == {"refine": True, "rotation_averaging": "prago"}
+    assert report["stats"]["networks"] == {"refine": True, "rotation_averaging": "prago", "confidence": True}
 
 
 def test_prago_run_through_the_worker_exits_6_on_corrupt_weights(tmp_path, damaged_weights):
