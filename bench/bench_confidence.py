@@ -29,7 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, cli_run, gt_intrinsics, link_subset, require_shared_data  # noqa: E402
 
-from prago_cli.lab.confidence_train import ConfidenceTrainConfig, metrics, train_and_evaluate  # noqa: E402
+from prago_cli.lab.confidence_train import ConfidenceTrainConfig, metrics, metrics_table, train_and_evaluate  # noqa: E402
 from bench_pipeline import evaluate_output  # noqa: E402
 
 OK_DEG = 5.0
@@ -61,12 +61,6 @@ def dev_set(dataset: Path, workdir: Path, weights: Path, limit: int | None) -> d
     return {"metrics": metrics(scores, labels), "scores": scores, "labels": labels, "confidence_stage_s": cost, "runs": per_graph}
 
 
-def _row(name: str, m: dict) -> str:
-    au = "-" if m["auroc"] is None else f"{m['auroc']:.3f}"
-    ece = "-" if m["ece"] is None else f"{m['ece']:.3f}"
-    return f"| {name} | {m['num_cameras']} | {100.0 * m['num_under_5_deg'] / max(m['num_cameras'], 1):.1f} % | {au} | {ece} |"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--graphs", type=Path, default=None, help="real_train graphs with runs (prago graphs); default: skip part 1")
@@ -81,7 +75,7 @@ def main() -> None:
     shipped = json.loads((args.weights / "confidence_v1.json").read_text())
     cfg = ConfidenceTrainConfig(**shipped["config"])
     out: dict = {}
-    lines = ["| cameras of | cameras | under 5 deg | AUROC | ECE |", "|---|---:|---:|---:|---:|"]
+    rows: dict[str, dict] = {}
     if args.graphs is not None:
         with tempfile.TemporaryDirectory() as tmp:
             info = train_and_evaluate(args.graphs, Path(tmp), cfg, loso=not args.no_loso,
@@ -91,8 +85,8 @@ def main() -> None:
         out["reproduced"] = same
         if "leave_one_scene_out" in info:
             for sc, m in info["leave_one_scene_out"]["per_scene"].items():
-                lines.append(_row(f"real_train {sc} (held out)", m))
-            lines.append(_row("real_train pooled (held out)", info["leave_one_scene_out"]["pooled"]))
+                rows[f"real_train {sc} (held out)"] = m
+            rows["real_train pooled (held out)"] = info["leave_one_scene_out"]["pooled"]
     work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="bench_confidence_"))
     pooled_s, pooled_y, costs = [], [], []
     for name in args.sets:
@@ -101,10 +95,10 @@ def main() -> None:
         pooled_s += res["scores"]
         pooled_y += res["labels"]
         costs += res["confidence_stage_s"]
-        lines.append(_row(f"{name} subsets (prago run)", res["metrics"]))
+        rows[f"{name} subsets (prago run)"] = res["metrics"]
     out["dev_pooled"] = metrics(pooled_s, pooled_y)
-    lines.append(_row("dev sets pooled", out["dev_pooled"]))
-    print("\n".join(lines))
+    rows["dev sets pooled"] = out["dev_pooled"]
+    print("\n".join(metrics_table(rows)))
     if costs:
         out["confidence_stage_s"] = {"median": statistics.median(costs), "max": max(costs), "runs": len(costs)}
         print(f"\nconfidence stage (load + forward, numpy): median {1000 * statistics.median(costs):.1f} ms, max {1000 * max(costs):.1f} ms over {len(costs)} runs")

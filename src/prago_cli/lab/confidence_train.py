@@ -272,7 +272,8 @@ def train_and_evaluate(graphs: Path, out_dir: Path, cfg: ConfidenceTrainConfig, 
     return info
 
 
-def _table(rows: dict[str, dict]) -> list[str]:
+def metrics_table(rows: dict[str, dict]) -> list[str]:
+    """Markdown rows of :func:`metrics` results (the card's and ``bench/bench_confidence.py``'s table)."""
     out = ["| cameras of | cameras | under 5 deg | AUROC | ECE |", "|---|---:|---:|---:|---:|"]
     for name, m in rows.items():
         au = "-" if m["auroc"] is None else f"{m['auroc']:.3f}"
@@ -296,14 +297,14 @@ def card(info: dict) -> str:
     if "leave_one_scene_out" in info:
         lo = info["leave_one_scene_out"]
         lines += ["## Leave-one-scene-out (each group scored by a model trained on the others)", "",
-                  *_table({**{f"{k} (held out)": v for k, v in lo["per_scene"].items()}, "pooled": lo["pooled"]}), ""]
+                  *metrics_table({**{f"{k} (held out)": v for k, v in lo["per_scene"].items()}, "pooled": lo["pooled"]}), ""]
         lines += ["Reliability diagram, pooled held-out cameras:", "", "| confidence bin | cameras | mean confidence | fraction under 5 deg |", "|---|---:|---:|---:|"]
         lines += [f"| {b['bin'][0]:.1f}-{b['bin'][1]:.1f} | {b['count']} | {b['mean_confidence']:.3f} | {b['fraction_under_5_deg']:.3f} |" for b in lo["pooled"]["reliability"]]
         lines.append("")
     if "dev_graphs" in info:
         dv = info["dev_graphs"]
         lines += ["## Dev sets (never trained on; graphs of their subsets.json, SIFT-only runs)", "",
-                  *_table({**dv["per_scene"], "pooled": dv["pooled"]}), ""]
+                  *metrics_table({**dv["per_scene"], "pooled": dv["pooled"]}), ""]
     lines += ["## Files", "", *[f"- `{k}`: sha256 `{v}`" for k, v in info["sha256"].items()],
               f"- golden output (`golden_inputs`): {info['golden_output']}", ""]
     return "\n".join(lines)

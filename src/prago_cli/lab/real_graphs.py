@@ -200,6 +200,7 @@ class EvidenceCache:
 
     def ensure(self, pairs: list[tuple[int, int]], progress: Progress | None = None) -> None:
         """Compute what ``pairs`` need and is not cached yet; save the cache."""
+        from prago_cli.pipeline import _EMPTY_FEATURES
         from prago_cli.stages.features import extract_features, match_all_pairs
         from prago_cli.stages.two_view import estimate_all_pairs
 
@@ -214,8 +215,7 @@ class EvidenceCache:
                 self.features[k] = f
             if progress:
                 progress(f"features {s.name}", min(start + 64, len(need)), len(need))
-        empty = ImageFeatures(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.uint8))
-        feats = [self.features.get(k, empty) for k in range(len(s.images))]
+        feats = [self.features.get(k, _EMPTY_FEATURES) for k in range(len(s.images))]
         for start in range(0, len(todo), 500):
             chunk = todo[start : start + 500]
             m = match_all_pairs(feats, cfg.matching, pairs=chunk)
@@ -317,8 +317,7 @@ def poser_graph(scene: Scene, subset: tuple[int, ...], ev: Evidence, run: dict, 
     cams = []
     for k, g in enumerate(subset):
         c = ev.cameras[k]
-        fx, fy, cx, cy = (c.params + (0.0,) * 4)[:4] if c.model != "SIMPLE_PINHOLE" else (c.params[0], c.params[0], c.params[1], c.params[2])
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        K = np.asarray(c.to_pycolmap().calibration_matrix(), dtype=np.float64)
         cams.append(PoserCamera(f"{scene.name}-{g}", scene.cam_from_world[g].inverse().matrix(), K, c.width, c.height,
                                 f"{scene.name}/{scene.images[g].name}"))
     n = len(subset)
