@@ -153,6 +153,7 @@ class ComponentPoses:
     weakly_constrained: list[int]  # local indices
     confidence_inputs: ConfidenceInputs
     rotation_decision: dict | None
+    confidence_raw: dict = dataclasses.field(default_factory=dict)  # confidence_inputs' arguments (prago graphs records them)
 
 
 def pose_component(component: list[int], graph: ViewGraph, ev: Evidence, cfg: RunConfig, timer: _Timer, nets: dict | None = None) -> ComponentPoses:
@@ -178,9 +179,11 @@ def pose_component(component: list[int], graph: ViewGraph, ev: Evidence, cfg: Ru
         outside[[local[g] for g in part]] = True
     weak_mask = np.zeros(len(component), dtype=bool)
     weak_mask[list(weak)] = True
-    inputs = confidence_inputs(len(component), idx, R_rel, support, tier, R_abs, pos.centres, np.asarray(pos.edges).reshape(-1, 2),
-                               np.asarray(pos.directions).reshape(-1, 3), outside, weak_mask)
-    return ComponentPoses(cam_from_world, pos, list(ra_edges), parts, list(weak), inputs, decision)
+    raw = {"n": len(component), "edge_index": np.asarray(idx, dtype=np.int64).reshape(-1, 2), "R_rel": np.array(R_rel, dtype=np.float64).reshape(-1, 3, 3),
+           "support": support, "tier": tier, "R_abs": np.array(R_abs, dtype=np.float64), "centres": None if pos.centres is None else np.array(pos.centres, dtype=np.float64),
+           "direction_edges": np.asarray(pos.edges, dtype=np.int64).reshape(-1, 2), "directions": np.array(pos.directions, dtype=np.float64).reshape(-1, 3),
+           "outside_main_part": outside, "weakly_constrained": weak_mask}
+    return ComponentPoses(cam_from_world, pos, list(ra_edges), parts, list(weak), confidence_inputs(**raw), decision, raw)
 
 
 def reconstruct_component(

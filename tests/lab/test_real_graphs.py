@@ -12,7 +12,8 @@ from click.testing import CliRunner
 
 from prago_cli.cli.app import main
 from prago_cli.lab.posernet_json import read_posernet_json
-from prago_cli.lab.real_graphs import covisibility, load_scene, sample_subsets
+from prago_cli.lab.real_graphs import covisibility, load_scene, raw_from_json, sample_subsets
+from prago_cli.stages.confidence import confidence_inputs
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "tum_fr3_office"
 
@@ -58,6 +59,12 @@ def test_graphs_hold_the_edges_and_the_run(built):
         assert len(run["rot_err_deg"]) == 6
         for m in run["models"]:
             assert len(m["node_x"]) == len(m["images"]) and all(run["model"][i] is not None for i in m["images"])
+            # the recorded raw arguments give the recorded inputs again (what train-confidence recomputes), within
+            # the file's rounding (6 significant digits of rotation vectors, inputs kept to 5 decimals)
+            ci = confidence_inputs(**raw_from_json(m["raw"]))
+            np.testing.assert_allclose(ci.node_x, np.asarray(m["node_x"]), atol=5e-4)
+            np.testing.assert_allclose(ci.edge_x, np.asarray(m["edge_x"]).reshape(-1, ci.edge_x.shape[1]), atol=5e-4)
+            assert ci.edge_index.tolist() == m["edge_index"]
         registered = [e for e in run["rot_err_deg"] if e is not None]
         assert registered and np.median(registered) < 5.0
 

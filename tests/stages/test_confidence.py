@@ -71,6 +71,32 @@ def test_numpy_forward_equals_torch():
         assert np.allclose(scripted(x, ei, ex).numpy(), ref, atol=1e-7)
 
 
+def test_numpy_forward_equals_torch_for_a_calibrated_ensemble():
+    torch = pytest.importorskip("torch")
+    from prago_cli.lab.confidence_train import ConfidenceEnsemble, ConfidenceTrainConfig, export_arrays, golden_inputs, make_net
+
+    rng = np.random.default_rng(4)
+    stats = (rng.normal(size=NODE_FEATURES), rng.uniform(0.5, 2, NODE_FEATURES), rng.normal(size=EDGE_FEATURES), rng.uniform(0.5, 2, EDGE_FEATURES))
+    nets = [make_net(ConfidenceTrainConfig(hidden=8, rounds=r, seed=k), *stats) for k, r in enumerate((2, 1, 2))]
+    ens = ConfidenceEnsemble(nets).eval()
+    with torch.no_grad():
+        ens.cal_a.fill_(0.7)
+        ens.cal_b.fill_(-0.3)
+    arrays = export_arrays(ens)
+    assert {"m0.w_in", "m2.w_msg.1", "cal_a"} <= set(arrays) and "m1.w_msg.1" not in arrays
+    x, ei, ex = (torch.from_numpy(a) for a in golden_inputs(arrays))
+    with torch.no_grad():
+        ref = ens(x, ei, ex).numpy()
+        single = [torch.sigmoid(n.logits(x, ei, ex)).numpy() for n in nets]
+    assert not np.allclose(ref, single[0], atol=1e-3)  # the members and the calibration count
+    params = ConfidenceParams(arrays)
+    assert params.members == ["m0.", "m1.", "m2."] and params.rounds("m1.") == 1
+    assert np.allclose(predict(params, ConfidenceInputs(x.numpy(), ei.numpy(), ex.numpy())), ref, atol=1e-6)
+    scripted = torch.jit.script(ens)
+    with torch.no_grad():
+        assert np.allclose(scripted(x, ei, ex).numpy(), ref, atol=1e-7)
+
+
 @pytest.mark.skipif(not (WEIGHTS / "confidence_v1.npz").is_file(), reason="no shipped confidence weights")
 def test_shipped_weights_golden_outputs():
     from prago_cli.networks.weights import sha256

@@ -37,6 +37,7 @@ class ConfidenceTrainConfig:
     lr: float = 3e-3
     weight_decay: float = 1e-4
     seed: int = 0
+    members: int = 1  # an ensemble: members trained with seeds seed, seed + 1, ...; their logits averaged
     # scene groups that must stay on one side of a split (dinoRing's views are near-duplicates of dino's)
     groups: dict[str, str] = field(default_factory=lambda: {"dinoRing": "dino"})
 
@@ -55,6 +56,8 @@ class Sample:
 def load_samples(path: Path, splits=None) -> list[Sample]:
     """One sample per model of every graph (cameras of models of one image carry no information: none)."""
     from prago_cli.lab.posernet_json import iter_posernet_json
+    from prago_cli.lab.real_graphs import raw_from_json
+    from prago_cli.stages.confidence import confidence_inputs
 
     out: list[Sample] = []
     for split, k, g in iter_posernet_json(Path(path), splits):
@@ -65,8 +68,13 @@ def load_samples(path: Path, splits=None) -> list[Sample]:
         for m in run["models"]:
             imgs = m["images"]
             e = np.array([err[i] for i in imgs], dtype=np.float64)
-            out.append(Sample(g.meta.get("scene", "?"), f"{split}[{k}]", np.asarray(m["node_x"], np.float32).reshape(len(imgs), NODE_FEATURES),
-                              np.asarray(m["edge_index"], np.int64).reshape(-1, 2), np.asarray(m["edge_x"], np.float32).reshape(-1, EDGE_FEATURES),
+            if "raw" in m:  # the inputs recomputed by the current code from what the run recorded
+                ci = confidence_inputs(**raw_from_json(m["raw"]))
+                node_x, edge_index, edge_x = ci.node_x, ci.edge_index, ci.edge_x
+            else:
+                node_x, edge_index, edge_x = m["node_x"], m["edge_index"], m["edge_x"]
+            out.append(Sample(g.meta.get("scene", "?"), f"{split}[{k}]", np.asarray(node_x, np.float32).reshape(len(imgs), NODE_FEATURES),
+                              np.asarray(edge_index, np.int64).reshape(-1, 2), np.asarray(edge_x, np.float32).reshape(-1, EDGE_FEATURES),
                               (e < ROT_OK_DEG).astype(np.float32), e))
     return out
 
@@ -113,6 +121,28 @@ class ConfidenceNet(nn.Module):
         return torch.sigmoid(self.logits(node_x, edge_index, edge_x))
 
 
+class ConfidenceEnsemble(nn.Module):
+    """The exported model: the mean of its members' logits, then ``cal_a * logit + cal_b``, through a sigmoid.
+
+    forward(node_x (N, F) float32, edge_index (E, 2) int64 with i < j, edge_x (E, G) float32) -> (N,) float32
+    (the contract of :class:`ConfidenceNet`)."""
+
+    def __init__(self, members: list[ConfidenceNet]):
+        super().__init__()
+        self.members = nn.ModuleList(members)
+        self.register_buffer("cal_a", torch.ones(()))
+        self.register_buffer("cal_b", torch.zeros(()))
+
+    def logits(self, node_x: torch.Tensor, edge_index: torch.Tensor, edge_x: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros(node_x.shape[0], dtype=node_x.dtype)
+        for m in self.members:
+            out = out + m.logits(node_x, edge_index, edge_x)
+        return self.cal_a * (out / float(len(self.members))) + self.cal_b
+
+    def forward(self, node_x: torch.Tensor, edge_index: torch.Tensor, edge_x: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.logits(node_x, edge_index, edge_x))
+
+
 def make_net(cfg: ConfidenceTrainConfig, mean_x=None, std_x=None, mean_e=None, std_e=None) -> ConfidenceNet:
     torch.manual_seed(cfg.seed)
     net = ConfidenceNet(cfg.hidden, cfg.rounds)
@@ -140,10 +170,9 @@ def _stats(samples: list[Sample]):
     return X.mean(0), np.where(sx > 1e-6, sx, 1.0), Ex.mean(0), np.where(se > 1e-6, se, 1.0)
 
 
-def train(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Callable[[str], None] | None = None):
-    """A trained :class:`ConfidenceNet` (eval mode)."""
+def _train_member(samples: list[Sample], cfg: ConfidenceTrainConfig, stats, log: Callable[[str], None] | None) -> ConfidenceNet:
     torch = _torch()
-    net = make_net(cfg, *_stats(samples))
+    net = make_net(cfg, *stats)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     loss_fn = torch.nn.BCEWithLogitsLoss()
@@ -158,9 +187,17 @@ def train(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Callable[[str]
             opt.step()
             total += float(loss.detach()) * len(y)
         if log and (epoch + 1) % 10 == 0:
-            log(f"epoch {epoch + 1}/{cfg.epochs}: loss {total / max(sum(len(s.label) for s in samples), 1):.4f}")
-    net.eval()
-    return net
+            log(f"seed {cfg.seed} epoch {epoch + 1}/{cfg.epochs}: loss {total / max(sum(len(s.label) for s in samples), 1):.4f}")
+    return net.eval()
+
+
+def train(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Callable[[str], None] | None = None) -> ConfidenceEnsemble:
+    """A trained :class:`ConfidenceEnsemble` of ``cfg.members`` networks (eval mode)."""
+    from dataclasses import replace
+
+    stats = _stats(samples)
+    members = [_train_member(samples, replace(cfg, seed=cfg.seed + k), stats, log) for k in range(cfg.members)]
+    return ConfidenceEnsemble(members).eval()
 
 
 def predict_samples(net, samples: list[Sample]) -> np.ndarray:
@@ -171,14 +208,21 @@ def predict_samples(net, samples: list[Sample]) -> np.ndarray:
 
 
 def export_arrays(net) -> dict[str, np.ndarray]:
-    """The network as :class:`prago_cli.stages.confidence.ConfidenceParams` arrays (``x @ w + b`` layout)."""
-    sd = {k: v.detach().numpy().astype(np.float64) for k, v in net.state_dict().items()}
-    out = {"w_in": sd["inp.weight"].T, "b_in": sd["inp.bias"], "w_out": sd["out.weight"][0], "b_out": sd["out.bias"][0]}
-    for r in range(len(net.msg)):
-        out[f"w_msg.{r}"], out[f"b_msg.{r}"] = sd[f"msg.{r}.weight"].T, sd[f"msg.{r}.bias"]
-        out[f"w_upd.{r}"], out[f"b_upd.{r}"] = sd[f"upd.{r}.weight"].T, sd[f"upd.{r}.bias"]
-    for k in ("mean_x", "std_x", "mean_e", "std_e"):
-        out[k] = sd[k]
+    """The model (a :class:`ConfidenceEnsemble`, or one :class:`ConfidenceNet`) as
+    :class:`prago_cli.stages.confidence.ConfidenceParams` arrays (``x @ w + b`` layout)."""
+    members = list(net.members) if isinstance(net, ConfidenceEnsemble) else [net]
+    out: dict[str, np.ndarray] = {}
+    for k, m in enumerate(members):
+        p = "" if len(members) == 1 else f"m{k}."
+        sd = {key: v.detach().numpy().astype(np.float64) for key, v in m.state_dict().items()}
+        out.update({p + "w_in": sd["inp.weight"].T, p + "b_in": sd["inp.bias"], p + "w_out": sd["out.weight"][0], p + "b_out": sd["out.bias"][0]})
+        for r in range(len(m.msg)):
+            out[f"{p}w_msg.{r}"], out[f"{p}b_msg.{r}"] = sd[f"msg.{r}.weight"].T, sd[f"msg.{r}.bias"]
+            out[f"{p}w_upd.{r}"], out[f"{p}b_upd.{r}"] = sd[f"upd.{r}.weight"].T, sd[f"upd.{r}.bias"]
+    for key in ("mean_x", "std_x", "mean_e", "std_e"):
+        out[key] = members[0].state_dict()[key].numpy().astype(np.float64)
+    if isinstance(net, ConfidenceEnsemble) and (float(net.cal_a) != 1.0 or float(net.cal_b) != 0.0):
+        out["cal_a"], out["cal_b"] = np.float64(float(net.cal_a)), np.float64(float(net.cal_b))
     return out
 
 

@@ -306,8 +306,56 @@ def run_subset(ev: Evidence, gt: list[Rigid3], cfg: RunConfig) -> dict:
             model[g], err[g] = m_idx, round(float(v), 4)
         ci = poses.confidence_inputs
         models.append({"images": list(comp), "node_x": np.round(ci.node_x, 5).tolist(), "edge_index": ci.edge_index.tolist(),
-                       "edge_x": np.round(ci.edge_x, 5).tolist()})
+                       "edge_x": np.round(ci.edge_x, 5).tolist(), "raw": raw_to_json(poses.confidence_raw)})
     return {"model": model, "rot_err_deg": err, "models": models}
+
+
+_ROTATIONS = ("R_rel", "R_abs")
+
+
+def raw_to_json(raw: dict) -> dict:
+    """:func:`~prago_cli.stages.confidence.confidence_inputs`' arguments as JSON, so that ``prago train-confidence``
+    recomputes the inputs with the current code (:func:`raw_from_json`). Rotations are stored as rotation vectors:
+    the graphs file keeps 6 significant digits, which costs a rotation vector about 1e-6 rad but a matrix's
+    near-identity residuals up to 0.05 deg (the angle of a rounded matrix goes as the square root of its error)."""
+    from scipy.spatial.transform import Rotation
+
+    out = {}
+    for k, v in raw.items():
+        if v is None or isinstance(v, (int, float)):
+            out[k] = v
+        elif k in _ROTATIONS:
+            a = np.asarray(v, dtype=np.float64).reshape(-1, 3, 3)
+            out[k] = Rotation.from_matrix(a).as_rotvec().tolist() if len(a) else []
+        else:
+            a = np.asarray(v)
+            out[k] = a.astype(int if a.dtype.kind in "biu" else float).tolist()
+    return out
+
+
+def raw_from_json(raw: dict) -> dict:
+    """The inverse of :func:`raw_to_json` (arrays of the shapes ``confidence_inputs`` takes)."""
+    shapes = {"edge_index": (-1, 2), "R_rel": (-1, 3, 3), "support": (-1, 4), "R_abs": (-1, 3, 3), "centres": (-1, 3),
+              "direction_edges": (-1, 2), "directions": (-1, 3)}
+    from scipy.spatial.transform import Rotation
+
+    out = {}
+    for k, v in raw.items():
+        if k == "n" or v is None:
+            out[k] = v
+        elif k in _ROTATIONS:
+            r = np.asarray(v, dtype=np.float64).reshape(-1, 3)
+            out[k] = Rotation.from_rotvec(r).as_matrix() if len(r) else np.zeros((0, 3, 3))
+        elif k == "directions":
+            d = np.asarray(v, dtype=np.float64).reshape(-1, 3)
+            out[k] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        elif k in ("edge_index", "direction_edges", "tier"):
+            out[k] = np.asarray(v, dtype=np.int64).reshape(shapes.get(k, (-1,)))
+        elif k in ("outside_main_part", "weakly_constrained"):
+            out[k] = np.asarray(v, dtype=bool).reshape(-1)
+        else:
+            out[k] = np.asarray(v, dtype=np.float64).reshape(shapes.get(k, (-1,)))
+    return out
 
 
 def poser_graph(scene: Scene, subset: tuple[int, ...], ev: Evidence, run: dict, meta: dict):

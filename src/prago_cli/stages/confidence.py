@@ -173,15 +173,22 @@ def _cycle_errors(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inl: np.nda
 class ConfidenceParams:
     """The exported network, as numpy arrays (names as in the TorchScript module's ``state_dict``).
 
-    ``w_in`` (F, H), ``b_in`` (H,); per round r: ``w_msg[r]`` (H + G, H), ``b_msg[r]`` (H,),
-    ``w_upd[r]`` (2H, H), ``b_upd[r]`` (H,); ``w_out`` (H,), ``b_out`` (); feature scaling ``mean_x``,
-    ``std_x`` (F,), ``mean_e``, ``std_e`` (G,)."""
+    Feature scaling ``mean_x``, ``std_x`` (F,), ``mean_e``, ``std_e`` (G,), shared by the members; per member
+    (prefix ``m<k>.`` in an ensemble of several, none for a single network): ``w_in`` (F, H), ``b_in`` (H,); per
+    round r: ``w_msg.<r>`` (H + G, H), ``b_msg.<r>`` (H,), ``w_upd.<r>`` (2H, H), ``b_upd.<r>`` (H,); ``w_out`` (H,),
+    ``b_out`` (). Optional calibration ``cal_a``, ``cal_b`` (): ``p = sigmoid(cal_a * mean member logit + cal_b)``."""
 
     arrays: dict[str, np.ndarray]
 
     @property
-    def rounds(self) -> int:
-        return sum(1 for k in self.arrays if k.startswith("w_msg."))
+    def members(self) -> list[str]:
+        """The members' key prefixes (``[""]`` for a single network)."""
+        if "w_in" in self.arrays:
+            return [""]
+        return sorted({k.split(".", 1)[0] + "." for k in self.arrays if k.endswith(".w_in")}, key=lambda p: int(p[1:-1]))
+
+    def rounds(self, prefix: str = "") -> int:
+        return sum(1 for k in self.arrays if k.startswith(prefix + "w_msg."))
 
 
 def load_params(path: Path) -> ConfidenceParams:
@@ -191,7 +198,7 @@ def load_params(path: Path) -> ConfidenceParams:
 
 def predict(params: ConfidenceParams, inputs: ConfidenceInputs) -> np.ndarray:
     """(n,) probabilities that each camera's rotation error is under 5 deg (numpy float64 forward pass of
-    :class:`prago_cli.lab.confidence_train.ConfidenceNet`; golden-tested against its TorchScript export)."""
+    :class:`prago_cli.lab.confidence_train.ConfidenceEnsemble`; golden-tested against its TorchScript export)."""
     a = params.arrays
     x = (inputs.node_x.astype(np.float64) - a["mean_x"]) / a["std_x"]
     n = len(x)
@@ -200,11 +207,16 @@ def predict(params: ConfidenceParams, inputs: ConfidenceInputs) -> np.ndarray:
     dst = np.r_[inputs.edge_index[:, 1], inputs.edge_index[:, 0]].astype(np.int64)
     ee = np.concatenate([e, e], axis=0)
     deg = np.maximum(np.bincount(dst, minlength=n), 1).astype(np.float64)[:, None]
-    h = np.maximum(x @ a["w_in"] + a["b_in"], 0.0)
-    for r in range(params.rounds):
-        m = np.maximum(np.concatenate([h[src], ee], axis=1) @ a[f"w_msg.{r}"] + a[f"b_msg.{r}"], 0.0)
-        agg = np.zeros_like(h)
-        np.add.at(agg, dst, m)
-        h = np.maximum(np.concatenate([h, agg / deg], axis=1) @ a[f"w_upd.{r}"] + a[f"b_upd.{r}"], 0.0)
-    logit = h @ a["w_out"] + a["b_out"]
+    logits = []
+    for p in params.members:
+        h = np.maximum(x @ a[p + "w_in"] + a[p + "b_in"], 0.0)
+        for r in range(params.rounds(p)):
+            m = np.maximum(np.concatenate([h[src], ee], axis=1) @ a[f"{p}w_msg.{r}"] + a[f"{p}b_msg.{r}"], 0.0)
+            agg = np.zeros_like(h)
+            np.add.at(agg, dst, m)
+            h = np.maximum(np.concatenate([h, agg / deg], axis=1) @ a[f"{p}w_upd.{r}"] + a[f"{p}b_upd.{r}"], 0.0)
+        logits.append(h @ a[p + "w_out"] + a[p + "b_out"])
+    logit = np.mean(logits, axis=0)
+    if "cal_a" in a:
+        logit = a["cal_a"] * logit + a["cal_b"]
     return 1.0 / (1.0 + np.exp(-logit))
