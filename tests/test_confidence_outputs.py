@@ -259,6 +259,12 @@ def test_run_summary_names_the_least_trusted_and_warns(fake_run, example_output,
                   "--rotation-averaging", "irls", "--overwrite"])
     assert res.exit_code == 0, res.stderr
     assert "confidence under" not in res.stderr and "least trusted" in res.stderr
+    # every one at 0.99 or more: one line that says so, no names
+    fake_run["values"] = dict(zip(names, [0.995] * 7 + [0.99]))
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--no-refine",
+                  "--rotation-averaging", "irls", "--overwrite"])
+    assert res.exit_code == 0, res.stderr
+    assert "least trusted" not in res.stderr and "all 8 images at 0.99 or more" in " ".join(res.stderr.split())
     # none known (a pipeline without confidences): neither
     fake_run["values"] = {}
     res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--no-refine",

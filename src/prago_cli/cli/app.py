@@ -21,6 +21,8 @@ from prago_cli import __version__
 from prago_cli.cli._common import (CONTEXT_SETTINGS, ProgressUI, Terminated, console, defer_signals, echo_stdout, fail, handle_signals,
                                    interrupted, release_signals, require_plotting, silence_colmap, single_thread_blas)
 
+ALL_TRUSTED_FROM = 0.99  # the run summary names no least-trusted images when every confidence is at least this
+
 
 class _LazyGroup(click.Group):
     """A group whose lab commands are imported when called (or listed by ``--help``), not at start-up."""
@@ -223,8 +225,11 @@ def _render_run(console, result, summary: dict, output: Path, verbose: int) -> N
             console.print(f"[yellow]left out:[/] {escape(name)}: {escape(info['reason'])}", soft_wrap=True)
     from prago_cli.report import image_confidences, least_trusted
 
-    low = least_trusted(image_confidences(summary["images"]))
-    if low:
+    confidences = image_confidences(summary["images"])
+    low = least_trusted(confidences)
+    if low and low[0][1] >= ALL_TRUSTED_FROM:  # "1.00" for every name says nothing
+        console.print(f"confidence (P(rotation error < 5 deg)): all {len(confidences)} images at {ALL_TRUSTED_FROM:g} or more", soft_wrap=True)
+    elif low:
         console.print("least trusted (P(rotation error < 5 deg)): " + ", ".join(f"{escape(n)} {c:.2f}" for n, c in low), soft_wrap=True)
     t = result.timings
     if verbose:

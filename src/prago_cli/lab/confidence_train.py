@@ -38,6 +38,9 @@ class ConfidenceTrainConfig:
     weight_decay: float = 1e-4
     seed: int = 0
     members: int = 1  # an ensemble: members trained with seeds seed, seed + 1, ...; their logits averaged
+    # Platt scaling of the ensemble's logit, fitted on out-of-fold logits: the training scene groups dealt into this
+    # many folds, each predicted by a model trained on the others (0: none)
+    calibration_folds: int = 0
     # scene groups that must stay on one side of a split (dinoRing's views are near-duplicates of dino's)
     groups: dict[str, str] = field(default_factory=lambda: {"dinoRing": "dino"})
 
@@ -191,8 +194,7 @@ def _train_member(samples: list[Sample], cfg: ConfidenceTrainConfig, stats, log:
     return net.eval()
 
 
-def train(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Callable[[str], None] | None = None) -> ConfidenceEnsemble:
-    """A trained :class:`ConfidenceEnsemble` of ``cfg.members`` networks (eval mode)."""
+def _train_ensemble(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Callable[[str], None] | None) -> ConfidenceEnsemble:
     from dataclasses import replace
 
     stats = _stats(samples)
@@ -200,10 +202,57 @@ def train(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Callable[[str]
     return ConfidenceEnsemble(members).eval()
 
 
-def predict_samples(net, samples: list[Sample]) -> np.ndarray:
+def fit_platt(logits: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
+    """``(a, b)`` minimising the cross-entropy of ``sigmoid(a * logit + b)`` (Platt scaling; deterministic)."""
+    from scipy.optimize import minimize
+
+    z, y = np.asarray(logits, np.float64), np.asarray(labels, np.float64)
+
+    def loss(p):
+        t = p[0] * z + p[1]
+        sig = 1.0 / (1.0 + np.exp(-t))
+        return float(np.mean(np.logaddexp(0.0, t) - y * t)), np.array([np.mean((sig - y) * z), np.mean(sig - y)])
+
+    res = minimize(loss, np.array([1.0, 0.0]), jac=True, method="L-BFGS-B", bounds=[(0.05, 20.0), (-20.0, 20.0)])
+    return float(res.x[0]), float(res.x[1])
+
+
+def calibration_split(samples: list[Sample], cfg: ConfidenceTrainConfig) -> list[list[str]]:
+    """The training scene groups dealt into ``cfg.calibration_folds`` folds (sorted, round robin)."""
+    groups = sorted({group_of(s.scene, cfg) for s in samples})
+    k = min(cfg.calibration_folds, len(groups))
+    return [groups[f::k] for f in range(k)] if k >= 2 else []
+
+
+def train(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Callable[[str], None] | None = None) -> ConfidenceEnsemble:
+    """A trained :class:`ConfidenceEnsemble` of ``cfg.members`` networks (eval mode), Platt-scaled on out-of-fold
+    logits when ``cfg.calibration_folds`` >= 2 and there are at least two scene groups."""
+    folds = calibration_split(samples, cfg) if cfg.calibration_folds else []
+    z, y = [], []
+    for fold in folds:
+        held = [s for s in samples if group_of(s.scene, cfg) in fold]
+        rest = [s for s in samples if group_of(s.scene, cfg) not in fold]
+        if log:
+            log(f"calibration fold {'+'.join(fold)}: {len(rest)} training models")
+        z.append(predict_samples(_train_ensemble(rest, cfg, None), held, logits=True))
+        y.append(np.concatenate([s.label for s in held]))
+    net = _train_ensemble(samples, cfg, log)
+    if folds:
+        a, b = fit_platt(np.concatenate(z), np.concatenate(y))
+        with torch.no_grad():
+            net.cal_a.fill_(a)
+            net.cal_b.fill_(b)
+        if log:
+            log(f"calibration: a {a:.4f}, b {b:.4f}")
+    return net
+
+
+def predict_samples(net, samples: list[Sample], logits: bool = False) -> np.ndarray:
+    """Per camera of ``samples`` (in order): the model's probabilities, or its logits."""
     torch = _torch()
     with torch.no_grad():
-        out = [net(*_batch([s])[:3]).numpy().astype(np.float64) for s in samples]
+        f = net.logits if logits else net
+        out = [f(*_batch([s])[:3]).numpy().astype(np.float64) for s in samples]
     return np.concatenate(out) if out else np.zeros(0)
 
 
