@@ -3,7 +3,7 @@
     python bench/bench_confidence.py [--graphs GRAPHS] [--weights DIR] [--sets tum_fr3_office strecha_fountain]
                                      [--limit N] [--workdir DIR] [--json FILE] [--no-loso]
 
-1. **Leave-one-scene-out on real_train** (``--graphs``: the file of ``prago graphs ... --num-graphs 150`` over
+1. **Leave-one-scene-out on real_train** (``--graphs``: the file of ``prago graphs ... --num-graphs 200`` over
    ``../shared/data/real_train``, see ``weights/CONFIDENCE.md``): for each scene group, a model trained with the
    shipped weights' recorded config on the other groups scores the held-out group's cameras (dinoRing stays
    with dino: its views are near-duplicates). The final model (all scenes) is trained too, and its golden

@@ -28,8 +28,9 @@ import numpy as np
 CONFIDENCE_WARN_BELOW = 0.5  # the run summary warns about registered images under this confidence
 CONSISTENT_DEG = 3.0  # an edge (or a rotation cycle) within this many degrees agrees with the averaged rotations
 MAX_TRIANGLE_NEIGHBOURS = 16  # cycles through a camera: among its strongest edges only (bounded cost on large graphs)
-NODE_FEATURES = 18
-EDGE_FEATURES = 9
+NODE_FEATURES = 24
+EDGE_FEATURES = 12
+SUPPORT_COLUMNS = 5
 WEIGHTS_FILE = "confidence.npz"
 
 
@@ -53,6 +54,23 @@ def _lg(x, scale: float) -> np.ndarray:
     return np.log1p(np.maximum(np.asarray(x, dtype=np.float64), 0.0)) / scale
 
 
+def inlier_spread(normalised_1: np.ndarray, normalised_2: np.ndarray, inlier_matches: np.ndarray) -> float:
+    """How widely a pair's 5-point inliers cover the field of view: per image the geometric mean of the standard
+    deviations of the inliers' normalised coordinates (``det(cov) ** 0.25``, in focal-length units), the smaller of
+    the two. Inliers on a small patch of a narrow field leave rotation and translation coupled (a rotation about an
+    axis across the baseline looks like a shift of the centre), so a pair of many inliers can be several degrees
+    off; 0 for fewer than 3 inliers. Recorded in the support (``prago graphs`` keeps it) but not an input: it
+    follows the scene's focal length and object size, and as an input it made held-out scenes worse
+    (docs/networks.md)."""
+    m = np.asarray(inlier_matches, dtype=np.int64).reshape(-1, 2)
+    if len(m) < 3:
+        return 0.0
+    out = []
+    for pts in (np.asarray(normalised_1)[m[:, 0], :2], np.asarray(normalised_2)[m[:, 1], :2]):
+        out.append(float(max(np.linalg.det(np.cov(pts.T)), 0.0) ** 0.25))
+    return min(out)
+
+
 def confidence_inputs(
     n: int,
     edge_index: np.ndarray,
@@ -72,22 +90,31 @@ def confidence_inputs(
         n: cameras in the component.
         edge_index: (E, 2) local indices ``i < j`` of the pairs the rotation averaging used.
         R_rel: (E, 3, 3) their ``cam2_from_cam1`` rotations (1 = i, 2 = j).
-        support: (E, 4) per pair: 5-point inliers, putative matches, matched boxes, median triangulation angle (deg).
+        support: (E, SUPPORT_COLUMNS) per pair: 5-point inliers, putative matches, matched boxes, median
+            triangulation angle (deg), :func:`inlier_spread` (not used).
         tier: (E,) 0 = verified pair not selected as an edge, 1 = view-graph edge, 2 = attach-tier edge.
         R_abs: (n, 3, 3) averaged ``cam_from_world`` rotations.
         centres: (n, 3) camera centres from translation averaging, or None.
         direction_edges: (D, 2) local pairs whose directions placed the centres, ``directions`` (D, 3) the unit
             world directions of ``c_i - c_j``; None when there are none.
         outside_main_part: (n,) bool, weakly_constrained: (n,) bool.
-    """
+
+    Edge inputs: support (inliers, ratio, boxes, triangulation angle), tier, residual against the
+    averaged rotations, BATA's direction residual, and the rotation triangles through the edge (smallest cycle
+    error, how many agree). Node inputs: aggregates of the camera's edges (degree, inlier mass, strongest and
+    second-strongest, smallest and second-smallest residual, consistent edges and their mass, the strongest
+    consistent edge), the triangles through it, its part and constraint, and the
+    component's own statistics (size, median residual, share of consistent edges, median inliers, share outside
+    the main part, median direction residual)."""
     edge_index = np.asarray(edge_index, dtype=np.int64).reshape(-1, 2)
     E = len(edge_index)
-    sup = np.asarray(support, dtype=np.float64).reshape(E, 4)
+    sup = np.asarray(support, dtype=np.float64).reshape(E, SUPPORT_COLUMNS)
     inl, nm, nb, tri = sup[:, 0], sup[:, 1], sup[:, 2], sup[:, 3]
     ii, jj = edge_index[:, 0], edge_index[:, 1]
+    R_rel = np.asarray(R_rel, dtype=np.float64).reshape(E, 3, 3)
     if E:
         # residual of cam_j_from_cam_i against R_j R_i^T
-        res = _angle_deg(np.einsum("eba,ebc->eac", np.asarray(R_rel), R_abs[jj] @ np.transpose(R_abs[ii], (0, 2, 1))))
+        res = _angle_deg(np.einsum("eba,ebc->eac", R_rel, R_abs[jj] @ np.transpose(R_abs[ii], (0, 2, 1))))
     else:
         res = np.zeros(0)
     tres = np.full(E, np.nan)
@@ -101,28 +128,38 @@ def confidence_inputs(
             if k is not None:
                 tres[k] = v
     has_t = ~np.isnan(tres)
-    edge_x = np.stack([
-        _lg(inl, 5.0), inl / np.maximum(nm, 1.0), _lg(nb, 3.0), _lg(res, 3.0), _lg(tri, 3.0),
-        (tier == 1).astype(float), (tier == 2).astype(float), np.where(has_t, _lg(np.nan_to_num(tres), 3.0), 0.0), has_t.astype(float),
-    ], axis=1) if E else np.zeros((0, EDGE_FEATURES))
-
-    consistent = res < CONSISTENT_DEG
-    g_med = float(np.median(res)) if E else 0.0
-    g_frac = float(np.mean(consistent)) if E else 0.0
     incident: list[list[int]] = [[] for _ in range(n)]
     for k, (a, b) in enumerate(edge_index.tolist()):
         incident[a].append(k)
         incident[b].append(k)
-    cycles = _cycle_errors(n, edge_index, np.asarray(R_rel), inl, incident)
+    cycles, edge_cycles = _cycle_errors(n, edge_index, R_rel, inl, incident)
+    none = _lg(180.0, 3.0)
+    edge_x = np.zeros((E, EDGE_FEATURES))
+    if E:
+        edge_x[:, :9] = np.stack([
+            _lg(inl, 5.0), inl / np.maximum(nm, 1.0), _lg(nb, 3.0), _lg(res, 3.0), _lg(tri, 3.0),
+            (tier == 1).astype(float), (tier == 2).astype(float), np.where(has_t, _lg(np.nan_to_num(tres), 3.0), 0.0), has_t.astype(float),
+        ], axis=1)
+        for k, cyc in enumerate(edge_cycles):
+            edge_x[k, 9] = _lg(min(cyc), 3.0) if cyc else none
+            edge_x[k, 10] = _lg(sum(1 for x in cyc if x < CONSISTENT_DEG), 3.0)
+            edge_x[k, 11] = float(bool(cyc))
+
+    consistent = res < CONSISTENT_DEG
+    g_med = float(np.median(res)) if E else 0.0
+    g_frac = float(np.mean(consistent)) if E else 0.0
+    g_inl = _lg(np.median(inl), 6.0) if E else 0.0
+    g_out = float(np.mean(outside_main_part)) if n else 0.0
+    g_tres = float(np.median(edge_x[has_t, 7])) if has_t.any() else 0.0
     node_x = np.zeros((n, NODE_FEATURES))
     for c in range(n):
         ks = np.array(incident[c], dtype=np.int64)
         f = node_x[c]
         f[11], f[12], f[13] = n / 30.0, _lg(g_med, 3.0), g_frac
         f[9], f[10] = float(outside_main_part[c]), float(weakly_constrained[c])
+        f[20], f[21], f[22] = g_inl, g_out, g_tres
         if len(ks) == 0:
-            f[4] = f[5] = _lg(180.0, 3.0)
-            f[14] = _lg(180.0, 3.0)
+            f[4] = f[5] = f[14] = f[23] = none
             continue
         w = inl[ks]
         top = np.sort(w)[::-1]
@@ -142,18 +179,24 @@ def confidence_inputs(
         f[15] = float(bool(cyc))
         f[16] = _lg(sum(1 for x in cyc if x < CONSISTENT_DEG), 3.0)
         t = tres[ks][has_t[ks]]
-        f[17] = _lg(np.median(t), 3.0) if len(t) else _lg(180.0, 3.0)
+        f[17] = _lg(np.median(t), 3.0) if len(t) else none
+        f[18] = float(np.mean([x < CONSISTENT_DEG for x in cyc])) if cyc else 0.0
+        f[19] = _lg(w[cons].max() if cons.any() else 0.0, 6.0)
+        f[23] = _lg(np.sort(r)[1], 3.0) if len(r) > 1 else none
     return ConfidenceInputs(node_x.astype(np.float32), edge_index, edge_x.astype(np.float32))
 
 
-def _cycle_errors(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inl: np.ndarray, incident: list[list[int]]) -> list[list[float]]:
-    """Per camera the rotation errors (deg) of the triangles through it, among its strongest
-    ``MAX_TRIANGLE_NEIGHBOURS`` edges."""
-    rel: dict[tuple[int, int], np.ndarray] = {}
+def _cycle_errors(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inl: np.ndarray,
+                  incident: list[list[int]]) -> tuple[list[list[float]], list[list[float]]]:
+    """The rotation errors (deg) of the triangles through each camera, among its strongest
+    ``MAX_TRIANGLE_NEIGHBOURS`` edges, and of the triangles through each edge (each triangle counted once per edge)."""
+    rel: dict[tuple[int, int], tuple[int, np.ndarray]] = {}
     for k, (a, b) in enumerate(edge_index.tolist()):
-        rel[(a, b)] = R_rel[k]  # cam_b_from_cam_a
-        rel[(b, a)] = R_rel[k].T
+        rel[(a, b)] = (k, R_rel[k])  # cam_b_from_cam_a
+        rel[(b, a)] = (k, R_rel[k].T)
     out: list[list[float]] = [[] for _ in range(n)]
+    per_edge: list[list[float]] = [[] for _ in range(len(edge_index))]
+    seen: set[tuple[int, int, int]] = set()
     for c in range(n):
         ks = sorted(incident[c], key=lambda k: -inl[k])[:MAX_TRIANGLE_NEIGHBOURS]
         nbrs = [int(edge_index[k, 1] if edge_index[k, 0] == c else edge_index[k, 0]) for k in ks]
@@ -161,9 +204,14 @@ def _cycle_errors(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inl: np.nda
             for y in range(x + 1, len(nbrs)):
                 a, b = nbrs[x], nbrs[y]
                 if (a, b) in rel:  # c -> a -> b -> c
-                    loop = rel[(b, c)] @ rel[(a, b)] @ rel[(c, a)]
-                    out[c].append(float(_angle_deg(loop)))
-    return out
+                    err = float(_angle_deg(rel[(b, c)][1] @ rel[(a, b)][1] @ rel[(c, a)][1]))
+                    out[c].append(err)
+                    tri = tuple(sorted((a, b, c)))
+                    if tri not in seen:
+                        seen.add(tri)
+                        for e in ((c, a), (a, b), (b, c)):
+                            per_edge[rel[e][0]].append(err)
+    return out, per_edge
 
 
 # --------------------------------------------------------------------------------------------- the model
