@@ -26,8 +26,8 @@ from prago_cli.io.cameras import resolve_cameras
 from prago_cli.io.images import check_image_file, list_images
 from prago_cli.networks.guard import check_refined, choose_rotations, resolve_networks
 from prago_cli.stages.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
-from prago_cli.stages.confidence import (CONFIDENCE_WARN_BELOW, SUPPORT_COLUMNS, ConfidenceInputs, ConfidenceParams, confidence_inputs, inlier_spread,
-                                        load_params, predict)
+from prago_cli.stages.confidence import (CONFIDENCE_WARN_BELOW, SUPPORT_COLUMNS, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params,
+                                        predict)
 from prago_cli.stages.rotation_averaging import average_rotations, matches_explained_score
 from prago_cli.stages.translation_averaging import position_cameras, weakly_constrained
 from prago_cli.stages.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
@@ -172,8 +172,7 @@ def pose_component(component: list[int], graph: ViewGraph, ev: Evidence, cfg: Ru
     weak = weakly_constrained(len(component), pos.edges)
     in_graph = set(graph_edges)
     tier = np.array([2 if e in attach else (1 if e in in_graph else 0) for e in ra_edges], dtype=np.int64)
-    support = np.array([[g.num_inliers, g.num_matches, len(g.box_matches), g.median_tri_angle_deg,
-                         inlier_spread(ev.normalised[i], ev.normalised[j], g.inlier_matches)] for (i, j), g in ((e, ev.pairs[e]) for e in ra_edges)],
+    support = np.array([[g.num_inliers, g.num_matches, len(g.box_matches), g.median_tri_angle_deg] for g in (ev.pairs[e] for e in ra_edges)],
                        dtype=np.float64).reshape(-1, SUPPORT_COLUMNS)
     local = {g: k for k, g in enumerate(component)}
     outside = np.zeros(len(component), dtype=bool)

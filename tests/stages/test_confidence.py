@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prago_cli.stages.confidence import (EDGE_FEATURES, NODE_FEATURES, ConfidenceInputs, ConfidenceParams, confidence_inputs, inlier_spread,
-                                        load_params, predict)
+from prago_cli.stages.confidence import EDGE_FEATURES, NODE_FEATURES, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params, predict
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
 
@@ -23,8 +22,7 @@ def _graph(n=5, wrong_edge=None, seed=0):
     rel = np.array([R[j] @ R[i].T for i, j in edges])
     if wrong_edge is not None:
         rel[wrong_edge] = Rotation.from_rotvec([0.0, 0.0, np.radians(40.0)]).as_matrix() @ rel[wrong_edge]
-    support = np.c_[rng.integers(50, 500, len(edges)), np.full(len(edges), 1000), rng.integers(3, 20, len(edges)), rng.uniform(2, 20, len(edges)),
-                    rng.uniform(0.02, 0.3, len(edges))]
+    support = np.c_[rng.integers(50, 500, len(edges)), np.full(len(edges), 1000), rng.integers(3, 20, len(edges)), rng.uniform(2, 20, len(edges))]
     centres = rng.normal(size=(n, 3))
     dirs = centres[edges[:, 0]] - centres[edges[:, 1]]
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -53,18 +51,6 @@ def test_a_wrong_edge_shows_in_its_cameras_inputs():
     assert ci.edge_x[0, 9] > np.log1p(30.0) / 3.0 and ci.edge_x[0, 10] == 0.0
     k = [tuple(e) for e in edges.tolist()].index((2, 3))
     assert ci.edge_x[k, 9] < 1e-3 and ci.node_x[0, 18] < 1.0 and ci.node_x[2, 18] < 1.0
-
-
-def test_inlier_spread_of_a_uniform_patch():
-    g = np.linspace(-0.1, 0.1, 41)
-    pts = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
-    wide = np.c_[3.0 * pts[:, 0], 3.0 * pts[:, 1]]
-    m = np.c_[np.arange(len(pts)), np.arange(len(pts))]
-    h = 0.1 * np.sqrt((41 + 1) / (3 * 40) * len(pts) / (len(pts) - 1))  # the sample std of 41 even steps over [-0.1, 0.1]
-    assert inlier_spread(pts, wide, m) == pytest.approx(h, rel=1e-6)  # the smaller of the two images
-    assert inlier_spread(wide, wide, m) == pytest.approx(3 * h, rel=1e-6)
-    assert inlier_spread(pts, wide, m[:2]) == 0.0
-    assert inlier_spread(np.c_[pts[:, 0], np.zeros(len(pts))], wide, m) == 0.0  # on a line: no area
 
 
 def test_a_camera_without_edges():

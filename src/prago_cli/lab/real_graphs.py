@@ -45,9 +45,9 @@ from typing import Callable, Iterator
 import numpy as np
 
 from prago_cli.config import RunConfig, apply_overrides
-from prago_cli.stages.confidence import SUPPORT_COLUMNS
 from prago_cli.errors import InputError
 from prago_cli.geometry.rigid import Rigid3
+from prago_cli.stages.confidence import SUPPORT_COLUMNS
 from prago_cli.types import CameraSpec, Evidence, ImageBoxes, ImageFeatures, ImageInfo, PairGeometry
 
 Progress = Callable[[str, int, int], None]
@@ -336,10 +336,9 @@ def raw_to_json(raw: dict) -> dict:
 
 def raw_from_json(raw: dict) -> dict:
     """The inverse of :func:`raw_to_json` (arrays of the shapes ``confidence_inputs`` takes)."""
-    shapes = {"edge_index": (-1, 2), "R_rel": (-1, 3, 3), "support": (-1, SUPPORT_COLUMNS), "R_abs": (-1, 3, 3), "centres": (-1, 3),
-              "direction_edges": (-1, 2), "directions": (-1, 3)}
     from scipy.spatial.transform import Rotation
 
+    shapes = {"edge_index": (-1, 2), "support": (-1, SUPPORT_COLUMNS), "centres": (-1, 3), "direction_edges": (-1, 2)}
     out = {}
     for k, v in raw.items():
         if k == "n" or v is None:

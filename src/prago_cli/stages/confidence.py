@@ -30,7 +30,7 @@ CONSISTENT_DEG = 3.0  # an edge (or a rotation cycle) within this many degrees a
 MAX_TRIANGLE_NEIGHBOURS = 16  # cycles through a camera: among its strongest edges only (bounded cost on large graphs)
 NODE_FEATURES = 24
 EDGE_FEATURES = 12
-SUPPORT_COLUMNS = 5
+SUPPORT_COLUMNS = 4
 WEIGHTS_FILE = "confidence.npz"
 
 
@@ -54,23 +54,6 @@ def _lg(x, scale: float) -> np.ndarray:
     return np.log1p(np.maximum(np.asarray(x, dtype=np.float64), 0.0)) / scale
 
 
-def inlier_spread(normalised_1: np.ndarray, normalised_2: np.ndarray, inlier_matches: np.ndarray) -> float:
-    """How widely a pair's 5-point inliers cover the field of view: per image the geometric mean of the standard
-    deviations of the inliers' normalised coordinates (``det(cov) ** 0.25``, in focal-length units), the smaller of
-    the two. Inliers on a small patch of a narrow field leave rotation and translation coupled (a rotation about an
-    axis across the baseline looks like a shift of the centre), so a pair of many inliers can be several degrees
-    off; 0 for fewer than 3 inliers. Recorded in the support (``prago graphs`` keeps it) but not an input: it
-    follows the scene's focal length and object size, and as an input it made held-out scenes worse
-    (docs/networks.md)."""
-    m = np.asarray(inlier_matches, dtype=np.int64).reshape(-1, 2)
-    if len(m) < 3:
-        return 0.0
-    out = []
-    for pts in (np.asarray(normalised_1)[m[:, 0], :2], np.asarray(normalised_2)[m[:, 1], :2]):
-        out.append(float(max(np.linalg.det(np.cov(pts.T)), 0.0) ** 0.25))
-    return min(out)
-
-
 def confidence_inputs(
     n: int,
     edge_index: np.ndarray,
@@ -91,7 +74,7 @@ def confidence_inputs(
         edge_index: (E, 2) local indices ``i < j`` of the pairs the rotation averaging used.
         R_rel: (E, 3, 3) their ``cam2_from_cam1`` rotations (1 = i, 2 = j).
         support: (E, SUPPORT_COLUMNS) per pair: 5-point inliers, putative matches, matched boxes, median
-            triangulation angle (deg), :func:`inlier_spread` (not used).
+            triangulation angle (deg).
         tier: (E,) 0 = verified pair not selected as an edge, 1 = view-graph edge, 2 = attach-tier edge.
         R_abs: (n, 3, 3) averaged ``cam_from_world`` rotations.
         centres: (n, 3) camera centres from translation averaging, or None.
