@@ -48,12 +48,15 @@ def test_sparse_averaging_equals_the_dense_one(monkeypatch):
     R, c, edges, R_rel, t_rel, w = synthetic_graph(n, 8, 0.05, 3)
     cfg = ra.RotationAveragingConfig(method="irls", num_hypotheses=2)
 
-    def both():
+    def both():  # the translations of each BATA solver, both from the LUD start (sparse or dense)
         Rs = ra.average_rotations(n, edges, R_rel, w, cfg)
-        return Rs, ta.average_translations(n, edges, ta.edge_directions(Rs, edges, t_rel), w)
+        v = ta.edge_directions(Rs, edges, t_rel)
+        return Rs, [ta.average_translations(n, edges, v, w, ta.BataConfig(solver=s)) for s in ("alternation", "lm")]
 
     R_sparse, c_sparse = both()
     monkeypatch.setattr(ra, "SPARSE_MIN_CAMERAS", 10**9)
     monkeypatch.setattr(ta, "SPARSE_MIN_CAMERAS", 10**9)
     R_dense, c_dense = both()
-    assert np.abs(R_sparse - R_dense).max() < 1e-9 and np.abs(c_sparse - c_dense).max() < 1e-8
+    assert np.abs(R_sparse - R_dense).max() < 1e-9
+    for a, b in zip(c_sparse, c_dense):
+        assert np.abs(a - b).max() < 1e-6

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from prago_cli.types import CameraSpec, ImageFeatures, PairGeometry
+from prago_cli.types import CameraSpec, ImageFeatures, PairGeometry, StrChoice
 
 
 # Graphs of at least this many cameras are solved with sparse matrices; smaller ones densely, as every recorded
@@ -34,14 +34,22 @@ LUD_SMOOTHING = 1e-6
 BATA_RIDGE = 1e-9
 
 
+class BataSolver(StrChoice):
+    AUTO = "auto"  # lm from SPARSE_MIN_CAMERAS cameras on, alternation below (as every recorded 5-30 image result)
+    ALTERNATION = "alternation"  # BATA's own: scales, then centres, inner_iters times per reweighting step
+    LM = "lm"  # Levenberg-Marquardt in centres and scales jointly, the scales eliminated per edge
+
+
 @dataclass(frozen=True)
 class BataConfig:
     init_iters: int = 10  # LUD initialisation reweighting steps
     outer_iters: int = 200  # robust reweighting steps (upper bound; stops at convergence)
-    inner_iters: int = 10  # scale updates per reweighting step
+    inner_iters: int = 10  # scale updates per reweighting step (alternation)
     robust_threshold: float = 0.1  # Huber-type threshold on the sine residual
-    tol: float = 1e-7  # relative change of the centres at convergence
+    tol: float = 1e-7  # relative change of the centres at convergence (alternation)
     weight_by_support: bool = False  # multiply the robust weights by the edge weights
+    solver: BataSolver = BataSolver.AUTO  # auto: lm on graphs of SPARSE_MIN_CAMERAS cameras or more | alternation | lm
+    lm_tol: float = 1e-10  # relative decrease of the robust cost at convergence (lm)
 
 
 def edge_directions(rotations: np.ndarray, edges: np.ndarray, t_rel: np.ndarray) -> np.ndarray:
@@ -60,35 +68,51 @@ def _incidence(n: int, edges: np.ndarray) -> np.ndarray:
     return A
 
 
+def _block_laplacian(n: int, edges: np.ndarray, blocks: np.ndarray):
+    """(3n, 3n) CSC matrix ``sum_e [[B_e, -B_e], [-B_e, B_e]]`` on the rows and columns of cameras ``(i, j)``: the
+    normal equations of residuals ``G_e (c_i - c_j)`` with ``B_e = G_e^T G_e`` (E, 3, 3). Built in time linear in
+    the edges."""
+    from scipy.sparse import coo_matrix
+
+    i, j = edges[:, 0], edges[:, 1]
+    a = np.arange(3)
+    rr, cc = np.meshgrid(a, a, indexing="ij")  # (3, 3): the block's row and column offsets
+    rows, cols, vals = [], [], []
+    for p, q, sign in ((i, i, 1.0), (j, j, 1.0), (i, j, -1.0), (j, i, -1.0)):
+        rows.append((3 * p[:, None, None] + rr[None]).ravel())
+        cols.append((3 * q[:, None, None] + cc[None]).ravel())
+        vals.append((sign * blocks).ravel())
+    return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * n, 3 * n)).tocsc()
+
+
 def _lud_init_sparse(n: int, edges: np.ndarray, v: np.ndarray, iters: int) -> np.ndarray:
-    """:func:`_lud_init` with sparse matrices: the same constrained least squares, built in time linear in the
-    edges and solved by SuperLU (the dense form costs the cube of cameras + edges)."""
-    from scipy.sparse import bmat, coo_matrix, csr_matrix, diags
+    """:func:`_lud_init` for large graphs: the same minimiser with each scale eliminated in closed form.
+
+    For fixed centres the best scale is ``s_e = v_e . (c_i - c_j)``, which leaves the residual
+    ``(I - v_e v_e^T)(c_i - c_j)``: the normal equations become a 3n x 3n block Laplacian (sparse, linear in the
+    edges) instead of the (3n + E)-square system in centres and scales, under the same two constraints.
+    """
+    from scipy.sparse import bmat, csr_matrix, identity
     from scipy.sparse.linalg import splu
 
     E = len(edges)
-    e3 = np.arange(3 * E)
-    axis = np.tile(np.arange(3), E)
-    rows = np.r_[e3, e3]
-    cols = np.r_[3 * np.repeat(edges[:, 0], 3) + axis, 3 * np.repeat(edges[:, 1], 3) + axis]
-    vals = np.r_[np.ones(3 * E), -np.ones(3 * E)]
-    A = coo_matrix((vals, (rows, cols)), shape=(3 * E, 3 * n)).tocsr()
-    V = coo_matrix((-v.reshape(-1), (e3, np.repeat(np.arange(E), 3))), shape=(3 * E, E)).tocsr()
-    M = bmat([[A, V]], format="csr")  # residual = M @ [c; s]
-    Cs = np.r_[np.asarray(A.T @ v.reshape(-1)).ravel(), np.zeros(E)]  # sum_e v_e . (c_i - c_j)
-    Cc = np.hstack([np.tile(np.eye(3), (1, n)), np.zeros((3, E))])
-    C = csr_matrix(np.vstack([Cs[None], Cc]))
+    proj = np.eye(3)[None] - v[:, :, None] * v[:, None, :]  # (E, 3, 3), idempotent: G^T G = G
+    Cs = np.zeros((n, 3))  # sum_e v_e . (c_i - c_j) as a row over the centres
+    np.add.at(Cs, edges[:, 0], v)
+    np.add.at(Cs, edges[:, 1], -v)
+    C = csr_matrix(np.vstack([Cs.reshape(1, -1), np.tile(np.eye(3), (1, n))]))
     d = np.r_[float(E), 0.0, 0.0, 0.0]
     w = np.ones(E)
-    nv = M.shape[1]
-    x = np.zeros(nv)
+    x = np.zeros(3 * n)
+    ei, ej = edges[:, 0], edges[:, 1]
     for _ in range(max(1, iters)):
-        H = (M.T @ diags(np.repeat(w, 3)) @ M) + 1e-12 * diags(np.ones(nv))
+        H = _block_laplacian(n, edges, w[:, None, None] * proj) + 1e-12 * identity(3 * n, format="csc")
         K = bmat([[2 * H, C.T], [C, None]], format="csc")
-        x = splu(K).solve(np.r_[np.zeros(nv), d])[:nv]
-        r = np.linalg.norm((M @ x).reshape(E, 3), axis=1)
+        x = splu(K).solve(np.r_[np.zeros(3 * n), d])[: 3 * n]
+        c = x.reshape(n, 3)
+        r = np.linalg.norm(np.einsum("eab,eb->ea", proj, c[ei] - c[ej]), axis=1)
         w = 1.0 / np.sqrt(r**2 + LUD_SMOOTHING)
-    return x[: 3 * n].reshape(n, 3)
+    return x.reshape(n, 3)
 
 
 def _lud_init(n: int, edges: np.ndarray, v: np.ndarray, iters: int) -> np.ndarray:
@@ -206,11 +230,16 @@ def average_translations(
     ref = int(np.argmax(np.bincount(edges.reshape(-1), minlength=n)))  # gauge: the best-connected camera
     c = c - c[ref]  # at the origin (recentred at the end)
     ei, ej = edges[:, 0], edges[:, 1]
-    solve = _centre_solver(n, edges, ref, sparse)
     w_edge = np.ones(E)
     if weights is not None and cfg.weight_by_support:
         w_edge = np.asarray(weights, float) / np.mean(weights)
-    for _ in range(cfg.outer_iters):
+    solver = cfg.solver if cfg.solver != "auto" else ("lm" if sparse else "alternation")
+    if solver == "lm":
+        c = _bata_lm(n, edges, v, w_edge, c, ref, cfg)
+    elif solver != "alternation":
+        raise ValueError(f"unknown BATA solver {cfg.solver!r} (auto | alternation | lm)")
+    solve = _centre_solver(n, edges, ref, sparse)
+    for _ in range(cfg.outer_iters if solver == "alternation" else 0):
         r = bata_residuals(c, edges, v)
         w = w_edge * np.where(r <= cfg.robust_threshold, 1.0, cfg.robust_threshold / np.maximum(r, 1e-12))
         c_prev_outer = c.copy()
@@ -227,6 +256,77 @@ def average_translations(
     c = c - c.mean(0)
     lengths = np.linalg.norm(c[edges[:, 0]] - c[edges[:, 1]], axis=1)
     return c / max(float(np.mean(lengths)), 1e-12)
+
+
+def _huber(r: np.ndarray, thr: float) -> tuple[np.ndarray, np.ndarray]:
+    """Huber costs ``r^2`` / ``2 thr r - thr^2`` of residuals and their reweighting ``min(1, thr / r)``."""
+    cost = np.where(r <= thr, r**2, 2.0 * thr * r - thr**2)
+    return cost, np.where(r <= thr, 1.0, thr / np.maximum(r, 1e-12))
+
+
+def _bata_lm(n: int, edges: np.ndarray, v: np.ndarray, w_edge: np.ndarray, c: np.ndarray, ref: int,
+             cfg: BataConfig) -> np.ndarray:
+    """BATA's robust cost ``sum w_e huber(|d_e (c_i - c_j) - v_e|)`` minimised by Levenberg-Marquardt in centres
+    and scales together (BATA's alternation of the two needs thousands of steps on a graph of a thousand cameras:
+    the scales and the long-wavelength bends of the centres are coupled).
+
+    At the best scale of each edge (``d_e = max(0, v_e . D_e) / |D_e|^2``, ``D_e = c_i - c_j``) the gradient in
+    ``d_e`` vanishes, so eliminating ``d_e`` from the Gauss-Newton system (a 1 x 1 Schur complement per edge)
+    leaves a block Laplacian in the centres with blocks ``w_e d_e^2 (I - D_e D_e^T / |D_e|^2)`` and gradient
+    ``sum w_e d_e (d_e D_e - v_e)``; the robust weights are refreshed at every step (IRLS). An edge pointing
+    the wrong way (``d_e = 0``) costs a constant 1 and moves nothing. The gauge: ``ref`` at the origin, and the
+    scale (a null direction of the system, held by the damping) reset to a mean edge length of 1 after each step.
+    Returns (n, 3) centres with ``ref`` at the origin.
+    """
+    from scipy.sparse import diags
+    from scipy.sparse.linalg import splu
+
+    ei, ej = edges[:, 0], edges[:, 1]
+    keep = np.repeat(np.arange(n) != ref, 3)
+    thr = cfg.robust_threshold
+
+    def normalised(x: np.ndarray) -> np.ndarray:
+        x = x - x[ref]
+        return x / max(float(np.mean(np.linalg.norm(x[ei] - x[ej], axis=1))), 1e-12)
+
+    def cost_of(x: np.ndarray) -> float:
+        return float(np.sum(w_edge * _huber(bata_residuals(x, edges, v), thr)[0]))
+
+    c = normalised(np.asarray(c, dtype=np.float64))
+    cost = cost_of(c)
+    lam = LM_INITIAL_DAMPING
+    for _ in range(cfg.outer_iters):
+        D = c[ei] - c[ej]
+        n2 = np.maximum((D**2).sum(1), 1e-300)
+        dot = (D * v).sum(1)
+        d = np.where(dot > 0, dot / n2, 0.0)
+        res = d[:, None] * D - v
+        w = w_edge * _huber(np.linalg.norm(res, axis=1), thr)[1]
+        blocks = (w * d * d)[:, None, None] * (np.eye(3)[None] - D[:, :, None] * D[:, None, :] / n2[:, None, None])
+        g = np.zeros((n, 3))
+        np.add.at(g, ei, (w * d)[:, None] * res)
+        np.add.at(g, ej, -(w * d)[:, None] * res)
+        H = _block_laplacian(n, edges, blocks)[keep][:, keep]
+        diag = H.diagonal()
+        floor = BATA_RIDGE * max(float(diag.mean()), 1e-12)
+        rhs = -g.reshape(-1)[keep]
+        converged = False
+        for _attempt in range(LM_MAX_RETRIES):
+            step = np.zeros(3 * n)
+            step[keep] = splu((H + diags(lam * diag + floor)).tocsc()).solve(rhs)
+            c_new = normalised(c + step.reshape(n, 3))
+            new_cost = cost_of(c_new)
+            if new_cost < cost:
+                converged = (cost - new_cost) <= cfg.lm_tol * max(cost, 1e-300)
+                c, cost = c_new, new_cost
+                lam = max(lam / LM_DAMPING_DOWN, LM_MIN_DAMPING)
+                break
+            lam *= LM_DAMPING_UP
+        else:
+            break
+        if converged:
+            break
+    return c
 
 
 def weakly_constrained(n: int, edges: np.ndarray) -> list[int]:
