@@ -38,7 +38,7 @@ def test_prago_run_works_with_the_lab_unimportable(tmp_path):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run(
         [sys.executable, "-c", script, "run", str(EXAMPLE / "images"), str(EXAMPLE / "boxes.json"), "-o", str(out),
-         "--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6", "-q"],
+         "--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6", "-q", "--set", "networks.consult=always"],
         capture_output=True, text=True, env=env, timeout=300,
     )
     assert proc.returncode == 0, proc.stderr

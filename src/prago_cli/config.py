@@ -24,6 +24,7 @@ from prago_cli.networks.apply import NetworksConfig
 from prago_cli.stages.box_association import BoxAssociationConfig
 from prago_cli.stages.bundle_adjustment import BundleAdjustConfig
 from prago_cli.stages.features import FeaturesConfig, MatchingConfig
+from prago_cli.stages.pairs import PairsConfig
 from prago_cli.stages.rotation_averaging import RotationAveragingConfig
 from prago_cli.stages.translation_averaging import BataConfig, PointPositioningConfig
 from prago_cli.stages.triangulation import TriangulationConfig
@@ -45,6 +46,7 @@ class RunConfig:
     cameras: CamerasConfig = field(default_factory=CamerasConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
+    pairs: PairsConfig = field(default_factory=PairsConfig)
     box_association: BoxAssociationConfig = field(default_factory=BoxAssociationConfig)
     two_view: TwoViewConfig = field(default_factory=TwoViewConfig)
     view_graph: ViewGraphConfig = field(default_factory=ViewGraphConfig)

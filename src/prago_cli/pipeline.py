@@ -24,7 +24,8 @@ from prago_cli.geometry.rigid import Rigid3
 from prago_cli.io.boxes import load_boxes
 from prago_cli.io.cameras import resolve_cameras
 from prago_cli.io.images import check_image_file, list_images
-from prago_cli.networks.guard import check_refined, choose_rotations, resolve_networks
+from prago_cli.networks.guard import check_refined, choose_rotations, consult_decision, resolve_networks, skip_networks
+from prago_cli.stages.pairs import select_pairs
 from prago_cli.stages.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
 from prago_cli.stages.confidence import (CONFIDENCE_WARN_BELOW, SUPPORT_COLUMNS, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params,
                                         predict)
@@ -248,36 +249,76 @@ def run(
         NoReconstructionError: valid inputs, but no component of two or more images (exit code 5).
     """
     t_start = time.perf_counter()
-    if preload is None:
-        from prago_cli.networks.worker import start_loading
-
-        # importing torch (~1.4 s) and loading the scripted modules take longer than the networks run:
-        # do both in the background, behind feature extraction and matching
-        preload = start_loading(cfg.networks.refine, cfg.rotation.method, cfg.networks.weights_dir)
+    loader = _NetworksLoader(cfg, preload)
     try:
-        return _run(images_dir, boxes_path, cfg, progress, preload, t_start)
+        return _run(images_dir, boxes_path, cfg, progress, loader, t_start)
     finally:
-        if preload is not None:
-            preload.close()
+        loader.close()
 
 
-def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress | None, preload, t_start: float) -> RunResult:
+class _NetworksLoader:
+    """The run's handle on the networks' loading (:func:`prago_cli.networks.worker.start_loading`): the caller's, one
+    started at once when the networks load early (:func:`~prago_cli.networks.worker.loads_early`: importing torch
+    and loading the scripted modules take longer than the networks run, so they load behind feature extraction and
+    matching), or one started when the view graph turns out to need them."""
+
+    def __init__(self, cfg: RunConfig, given=None):
+        from prago_cli.networks.worker import loads_early
+
+        self.handle = given
+        if given is None and loads_early(cfg):
+            self.start(cfg)
+        elif given is None:
+            self._verify(cfg)
+
+    @staticmethod
+    def _verify(cfg: RunConfig) -> None:
+        """Weights the run may load later are checked now (present, checksums), so that bad ones fail before any work."""
+        from prago_cli.networks.weights import verify_weights
+        from prago_cli.networks.worker import wants_networks, weights_folder
+
+        if wants_networks(cfg.networks.refine, cfg.rotation.method):
+            folder = weights_folder(cfg.networks.weights_dir)
+            if folder is not None:
+                verify_weights(folder)
+
+    def start(self, cfg: RunConfig):
+        if self.handle is None:
+            from prago_cli.networks.worker import start_loading
+
+            self.handle = start_loading(cfg.networks.refine, cfg.rotation.method, cfg.networks.weights_dir)
+        return self.handle
+
+    def close(self) -> None:
+        if self.handle is not None:
+            self.handle.close()
+
+
+def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress | None, loader: _NetworksLoader, t_start: float) -> RunResult:
     """The stages in order (see the module docstring); :func:`run` owns the networks' loader."""
     timer = _Timer(progress)
     confidence = ConfidenceWeights(cfg)
     with timer.stage("inputs"):
         images, boxes_by_index, cameras, warnings = _read_inputs(images_dir, boxes_path, cfg)
     boxes, active, left_out = _images_with_boxes(images, boxes_by_index, boxes_path)
-    ev, affine_pass = _two_view_evidence(images, cameras, boxes, active, cfg, timer, progress)
+    ev, affine_pass, pairs_report = _two_view_evidence(images, cameras, boxes, active, cfg, timer, progress)
     with timer.stage("view_graph"):
         graph = build_view_graph(len(images), ev.pairs, cfg.view_graph, active=active)
         left_out.update({images[k].name: reason for k, reason in graph.left_out.items()})
     counts = _counts(images, active, ev.features, ev.matches, ev.pairs, graph)
+    counts["pair_selection"] = pairs_report
     if affine_pass is not None:
         counts["affine_pass"] = affine_pass
+    decision = consult_decision(graph, ev.pairs, cfg)
+    if decision["consult"]:
+        preload = loader.start(cfg)
+    else:  # nothing for the networks to do: the classical path, and no torch
+        cfg, preload = skip_networks(cfg), None
     nets, cfg, net_notes = resolve_networks(cfg, len(active), preload)
     warnings += net_notes
-    counts["networks"] = {"refine": cfg.networks.refine == "on", "rotation_averaging": cfg.rotation.method}
+    counts["networks"] = {"refine": cfg.networks.refine == "on", "rotation_averaging": cfg.rotation.method,
+                          "consulted": decision["consult"], "reason": decision["reason"],
+                          "weakly_held": [images[k].name for k in decision["weakly_held"]]}
     if cfg.networks.refine == "on" and nets is not None:
         with timer.stage("refinement"):
             counts["refinement"] = _refine_pairs(ev, graph, nets, cfg)
@@ -292,9 +333,9 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
             models, cameras = _bundle_adjust(models, images, ev, cfg)
     models.sort(key=lambda m: (-len(m.image_ids), m.image_ids[0]))
     warnings += _rough_warnings(models, images, cfg) + _confidence_warnings(models, images)
-    _final_counts(counts, models, timer, preload, t_start)
-    if preload is not None:
-        warnings += preload.notes  # e.g. the worker process failed and the networks ran here instead
+    _final_counts(counts, models, timer, loader.handle, t_start)
+    if loader.handle is not None:
+        warnings += loader.handle.notes  # e.g. the worker process failed and the networks ran here instead
     return RunResult(images=images, cameras=cameras, features=ev.features, pairs=ev.pairs, models=models, left_out=left_out,
                      stats=counts, timings=timer.timings, config=cfg.to_dict(), warnings=warnings)
 
@@ -361,16 +402,17 @@ def _images_with_boxes(images: list[ImageInfo], boxes_by_index: dict[int, ImageB
     return boxes, active, left_out
 
 
-def _two_view_evidence(images, cameras, boxes, active, cfg: RunConfig, timer: _Timer, progress) -> tuple[Evidence, dict | None]:
-    """Features, matches of every pair of active images, two-view geometry, ``auto``'s affine pass and the
-    normalised keypoints."""
+def _two_view_evidence(images, cameras, boxes, active, cfg: RunConfig, timer: _Timer, progress) -> tuple[Evidence, dict | None, dict]:
+    """Features, the pairs to match (:func:`~prago_cli.stages.pairs.select_pairs`), their matches, two-view geometry,
+    ``auto``'s affine pass and the normalised keypoints; with the affine pass's and the pair selection's reports."""
     with timer.stage("features"):
         feats_active = extract_features([images[k] for k in active], cfg.features, progress=progress)
     features = [_EMPTY_FEATURES] * len(images)
     for k, f in zip(active, feats_active):
         features[k] = f
+    with timer.stage("pairs"):
+        pair_list, pairs_report = select_pairs(images, active, features, cfg.pairs, cfg.seed)
     with timer.stage("matching"):
-        pair_list = [(a, b) for ai, a in enumerate(active) for b in active[ai + 1 :]]
         matches = match_all_pairs(features, cfg.matching, pairs=pair_list, progress=progress)
     with timer.stage("two_view"):
         pairs = estimate_all_pairs(cameras, features, matches, boxes, cfg.two_view, cfg.box_association, cfg.num_threads, cfg.seed, progress)
@@ -379,7 +421,7 @@ def _two_view_evidence(images, cameras, boxes, active, cfg: RunConfig, timer: _T
         features, matches, pairs, affine_pass = _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg, timer, progress)
     on = set(active)
     normalised = [normalise_keypoints(cameras[k], features[k].keypoints) if k in on else np.zeros((0, 2)) for k in range(len(images))]
-    return Evidence(cameras=cameras, boxes=boxes, features=features, matches=matches, pairs=pairs, normalised=normalised), affine_pass
+    return Evidence(cameras=cameras, boxes=boxes, features=features, matches=matches, pairs=pairs, normalised=normalised), affine_pass, pairs_report
 
 
 _EMPTY_FEATURES = ImageFeatures(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.uint8))

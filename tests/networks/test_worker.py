@@ -158,15 +158,47 @@ def test_prago_run_through_the_worker_writes_the_in_process_model(tmp_path):
     from prago_cli.cli import main
 
     fresh, here = tmp_path / "fresh", tmp_path / "here"
-    res = _cli(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", fresh, *INTRINSICS, "-q", "--json"], tmp_path)
+    always = ["--set", "networks.consult=always"]  # the example's strong pairs need no network: ask for them
+    res = _cli(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", fresh, *INTRINSICS, "-q", "--json", *always], tmp_path)
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["num_registered"] == 8  # stdout carries the JSON only, nothing from the worker
-    res2 = CliRunner().invoke(main, [str(a) for a in ["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", here, *INTRINSICS, "-q"]])
+    res2 = CliRunner().invoke(main, [str(a) for a in ["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", here, *INTRINSICS, "-q", *always]])
     assert res2.exit_code == 0, res2.output
     for f in sorted(p.name for p in (here / "0").iterdir()):
         assert (fresh / "0" / f).read_bytes() == (here / "0" / f).read_bytes(), f
     report = json.loads((fresh / "prago_run.json").read_text())
-    assert report["stats"]["networks"] == {"refine": True, "rotation_averaging": "prago", "confidence": True}
+    nets = report["stats"]["networks"]
+    assert {k: nets[k] for k in ("refine", "rotation_averaging", "confidence", "consulted")} == {
+        "refine": True, "rotation_averaging": "prago", "confidence": True, "consulted": True}
+    assert report["stats"]["peak_rss_mb"]["networks_worker"] > 0  # the worker ran
+
+
+def test_a_graph_held_by_strong_pairs_never_imports_torch(tmp_path):
+    """By default the networks are consulted only where the view graph needs them: on the example (every image
+    held by two or more strong pairs) no worker starts and torch is not imported, and the model is the classical
+    path's, byte for byte."""
+    out, classical = tmp_path / "out", tmp_path / "classical"
+    code = (
+        "import sys\n"
+        "from prago_cli.cli import main\n"
+        f"main(['run', {str(EXAMPLE / 'images')!r}, {str(EXAMPLE / 'boxes.json')!r}, '-o', {str(out)!r}, "
+        + ", ".join(repr(str(a)) for a in INTRINSICS) + ", '-q'], standalone_mode=False)\n"
+        "print('torch' in sys.modules)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines()[-1] == "False"
+    report = json.loads((out / "prago_run.json").read_text())
+    nets = report["stats"]["networks"]
+    assert nets["consulted"] is False and nets["reason"] == "strong pairs hold every image" and nets["weakly_held"] == []
+    assert nets["refine"] is False and nets["rotation_averaging"] == "irls"
+    assert report["stats"]["peak_rss_mb"]["networks_worker"] is None
+    res = _cli(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", classical, *INTRINSICS, "-q", "--no-refine",
+                "--rotation-averaging", "irls"], tmp_path)
+    assert res.returncode == 0, res.stderr
+    for f in ("cameras.bin", "images.bin", "points3D.bin"):
+        assert (out / "0" / f).read_bytes() == (classical / "0" / f).read_bytes(), f
 
 
 def test_prago_run_through_the_worker_exits_6_on_corrupt_weights(tmp_path, damaged_weights):

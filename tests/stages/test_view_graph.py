@@ -145,6 +145,10 @@ def test_pairs_between_parts_of_the_strong_tier():
     # strong: 0-1, 1-2 and 3-4; 2-3 weak, 4-5 failed; 6 not active
     pairs = _pairs(_pair(0, 1, 50), _pair(1, 2, 40), _pair(3, 4, 80), _pair(2, 3, 20), _pair(4, 5, 90, status="ransac_failed"))
     got = pairs_between_parts(7, pairs, ViewGraphConfig(strong_min_inliers=30), active=[0, 1, 2, 3, 4, 5])
+    assert got == [(2, 3), (4, 5)]  # only pairs that were matched (a pair selection leaves the others out)
+    # every pair matched (exhaustive), the same parts: every pair between them
+    every = {**{(i, j): _pair(i, j, 5, status="few_inliers") for i in range(6) for j in range(i + 1, 6)}, **pairs}
+    got = pairs_between_parts(7, every, ViewGraphConfig(strong_min_inliers=30), active=[0, 1, 2, 3, 4, 5])
     parts = [{0, 1, 2}, {3, 4}, {5}]
     expect = [(i, j) for i in range(6) for j in range(i + 1, 6) if not any(i in p and j in p for p in parts)]
     assert got == expect
@@ -158,6 +162,8 @@ def test_pairs_between_parts_does_not_trust_a_weak_single_link():
     # two triangles joined only by 2-3 (35 inliers); camera 6 hangs on 5-6 (200 inliers)
     pairs = _pairs(_pair(0, 1, 50), _pair(1, 2, 50), _pair(0, 2, 50), _pair(2, 3, 35),
                    _pair(3, 4, 80), _pair(4, 5, 80), _pair(3, 5, 80), _pair(5, 6, 200))
+    # every other pair matched too, with too few inliers to count (as exhaustive matching leaves them)
+    pairs = {**{(i, j): _pair(i, j, 5, status="few_inliers") for i in range(7) for j in range(i + 1, 7)}, **pairs}
     cfg = ViewGraphConfig(strong_min_inliers=30)
 
     def between(*parts):

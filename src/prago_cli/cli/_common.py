@@ -139,7 +139,7 @@ class ProgressUI:
     """Adapts ``progress(stage, done, total)`` callbacks to a rich progress bar on stderr."""
 
     LABELS = {
-        "inputs": "reading inputs", "features": "extracting features", "matching": "matching pairs",
+        "inputs": "reading inputs", "features": "extracting features", "pairs": "selecting pairs", "matching": "matching pairs",
         "two_view": "5-point per pair", "view_graph": "view graph", "rotation_averaging": "rotation averaging",
         "translation_averaging": "translation averaging", "triangulation": "triangulation",
         "bundle_adjustment": "bundle adjustment", "refinement": "pose refinement network",

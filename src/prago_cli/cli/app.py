@@ -73,6 +73,7 @@ def main() -> None:
 @click.option("--database", type=click.Path(path_type=Path), default=None, help="Also write a COLMAP database (keypoints, matches, two-view geometries) here.")
 @click.option("--output-format", type=click.Choice(["bin", "txt"]), default="bin", show_default=True, help="COLMAP model format.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed: runs with the same inputs and seed give the same output.")
+@click.option("--pairs", "pairs", default=None, metavar="auto|exhaustive|retrieval|sequential|FILE", help="Image pairs to match: every pair, each image's most similar images by a global descriptor of its features (retrieval), each with the next ones in name order (sequential), or a COLMAP match_pairs file (one 'name1 name2' a line); auto: exhaustive up to 50 images, retrieval above.  [default: auto]")
 @click.option("--threads", type=click.IntRange(1), default=2, show_default=True, help="Worker threads.")
 @click.option("--config", "config_path", type=click.Path(path_type=Path), default=None, help="Start from the configuration of a previous run (its OUT/prago_run.json) or a JSON config; options given here override it.")
 @click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=VALUE", help="Set any configuration field (repeatable), e.g. --set two_view.threshold_px=1.5; applied last.")
@@ -88,12 +89,12 @@ def run_cmd(images: Path, boxes: Path, output: Path, database, output_format, co
     handle_signals()
     try:
         stale = _check_outputs(output, database, plot, overwrite)
-        if config_path is None and not overrides:
-            # the default path: the networks' worker process starts importing torch before the pipeline's
-            # own imports, and overlaps them
+        if config_path is None and not overrides and (options["refine"] is True or options["rotation_averaging"] == "prago"):
+            # networks asked for: the worker process starts importing torch before the pipeline's own imports, and
+            # overlaps them (by default the run loads them only if its view graph needs them)
             loader = _start_loading(options["refine"], options["rotation_averaging"], options["weights_dir"])
         cfg = _run_config(click.get_current_context(), options, config_path, overrides)
-        if loader is None:
+        if loader is None and _loads_early(cfg):
             loader = _start_loading(cfg.networks.refine, cfg.rotation.method, cfg.networks.weights_dir)
         silence_colmap(verbose)
         handle_signals()  # again: importing pycolmap installed glog's SIGTERM handler, which aborts with a stack trace
@@ -127,6 +128,12 @@ def _check_outputs(output: Path, database: Path | None, plot: Path | None, overw
     return [f"removed {p}, left by a run that was killed" for p in remove_stale_temporaries(output)]
 
 
+def _loads_early(cfg) -> bool:
+    from prago_cli.networks.worker import loads_early
+
+    return loads_early(cfg)
+
+
 def _start_loading(refine, rotation_averaging, weights_dir):
     from prago_cli.networks.worker import start_loading
 
@@ -142,6 +149,7 @@ _OPTION_FIELDS = {
     "min_box_matches": [("box_association", "min_box_matches")], "attach_min_inliers": [("view_graph", "attach_min_inliers")],
     "keypoints": [("two_view", "keypoints")], "rotation_averaging": [("rotation", "method")], "refine": [("networks", "refine")],
     "weights_dir": [("networks", "weights_dir")], "bundle_adjust": [("bundle_adjust", "enabled")],
+    "pairs": [("pairs", "method"), ("pairs", "file")],
 }
 
 
@@ -158,20 +166,37 @@ def _run_config(ctx: click.Context, options: dict[str, Any], config_path: Path |
     values["camera_params"] = parse_camera_params(values["camera_params"]) if values["camera_params"] else None
     values["refine"] = "auto" if values["refine"] is None else ("on" if values["refine"] else "off")
     values["weights_dir"] = str(values["weights_dir"]) if values["weights_dir"] is not None else None
+    values["pairs"], pairs_file = _pairs_option(values["pairs"])
     if values["cameras_file"] is not None and not values["cameras_file"].exists():
         raise InputError("cameras file not found", path=values["cameras_file"])
     cfg = load_config(config_path) if config_path is not None else RunConfig()
     given = {k for k in values if config_path is None or ctx.get_parameter_source(k) not in (click.core.ParameterSource.DEFAULT, None)}
     top: dict[str, Any] = {}
     stages: dict[str, dict[str, Any]] = {}
+    if values["pairs"] is None:  # not given: the default (or --config's)
+        given.discard("pairs")
     for option in sorted(given):
         for section, name in _OPTION_FIELDS[option]:
             if name is None:
                 top[section] = values[option]
+            elif (option, name) == ("pairs", "file"):
+                stages.setdefault(section, {})[name] = pairs_file
             else:
                 stages.setdefault(section, {})[name] = values[option]
     cfg = cfg.replace(**top, **stages)
     return apply_overrides(cfg, overrides)
+
+
+def _pairs_option(value: str | None) -> tuple[str | None, str | None]:
+    """``--pairs``: a method name, or the path of a pairs file (which must exist) -> (method, file)."""
+    from prago_cli.errors import InputError
+
+    if value is None or value in ("auto", "exhaustive", "retrieval", "sequential"):
+        return value, None
+    path = Path(value)
+    if not path.is_file():
+        raise InputError("pairs file not found (--pairs takes auto, exhaustive, retrieval, sequential or a file)", path=path)
+    return "file", str(path.resolve())
 
 
 def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose, quiet, plot=None, loader=None, stale=()) -> dict:
@@ -180,7 +205,7 @@ def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose
     from prago_cli.api import run
 
     out = console()
-    with ProgressUI(not quiet and sys.stderr.isatty()) as progress:
+    with ProgressUI(not quiet and sys.stderr.isatty(), remaining=True) as progress:  # per stage: counts, time, time left
         done = run(images, boxes, cfg, progress=progress, preload=loader)
     done.result.warnings[:0] = list(stale)
     if not quiet:

@@ -24,9 +24,17 @@ class NetworkUse(StrChoice):
     OFF = "off"
 
 
+class NetworkConsult(StrChoice):
+    NEEDED = "needed"  # auto settings consult the networks only where strong pairs do not hold every camera
+    ALWAYS = "always"  # auto settings consult them on every graph (their weights loaded from the start)
+
+
 @dataclass(frozen=True)
 class NetworksConfig:
     refine: NetworkUse = NetworkUse.AUTO  # auto: the refinement network whenever its weights load | on | off (--refine/--no-refine)
+    # needed: under auto, the refinement and averaging networks (and torch) only for a view graph that strong pairs
+    # do not hold (networks.guard.consult_decision) | always
+    consult: NetworkConsult = NetworkConsult.NEEDED
     confidence: NetworkUse = NetworkUse.AUTO  # the per-camera confidence (numpy, no torch): auto whenever its weights are found | on | off
     weights_dir: str | None = None  # default: $PRAGO_WEIGHTS_DIR, the packaged weights, the repository's weights/
     rago_iterations: int | None = None  # iterations of the averaging network; None: what the weights were trained for

@@ -1,5 +1,7 @@
 """Whether the PRAGO networks run, and whether their answers are used: the decisions, in one place.
 
+* :func:`consult_decision`: whether a view graph needs the networks at all (under ``auto``, a graph that strong
+  pairs hold everywhere takes the classical path, and torch is never imported);
 * :func:`resolve_networks`: ``auto`` settings become ``on``/``off`` (``prago``/``irls``) by whether weights load;
 * :func:`check_refined`: a refined relative pose replaces the 5-point one only where its rotation explains
   clearly more of the pair's putative matches;
@@ -18,6 +20,51 @@ from typing import Any, Callable
 import numpy as np
 
 from prago_cli.types import CameraSpec, PairGeometry
+
+
+def consult_decision(graph, pairs: dict[tuple[int, int], PairGeometry], cfg) -> dict:
+    """Whether this view graph needs the refinement and averaging networks.
+
+    A component needs them where its view graph has a weak or attach-tier edge (pairs under
+    ``view_graph.strong_min_inliers`` inliers hold parts of it), or a camera with fewer than two strong edges
+    (one pair holds it). Elsewhere the networks have nothing to do: on every TUM and fountain subset measured
+    (issue #17) their answers were the classical ones, while loading them costs a torch import (about 1 s of CPU).
+    An explicit request (``networks.refine=on``, ``rotation.method=prago``) or ``networks.consult=always`` consults
+    them on any graph.
+
+    Returns ``{"consult": bool, "reason": str, "weakly_held": [image indices]}`` (recorded in ``prago_run.json``).
+    """
+    if cfg.networks.refine == "on" or cfg.rotation.method == "prago":
+        return {"consult": True, "reason": "requested", "weakly_held": []}
+    if cfg.networks.refine == "off" and cfg.rotation.method != "auto":
+        return {"consult": False, "reason": "off", "weakly_held": []}
+    strong = cfg.view_graph.strong_min_inliers
+    weak = set(graph.weak_edges) | set(graph.attach_edges)
+    held: list[int] = []
+    for comp in graph.components:
+        members = set(comp)
+        edges = [e for e in graph.edges if e[0] in members]
+        if any(e in weak for e in edges):
+            held += comp
+            continue
+        degree = {k: 0 for k in comp}
+        for e in edges:
+            if pairs[e].num_inliers >= strong:
+                degree[e[0]] += 1
+                degree[e[1]] += 1
+        held += [k for k in comp if degree[k] < 2]
+    held = sorted(set(held))
+    if cfg.networks.consult == "always":
+        return {"consult": True, "reason": "always", "weakly_held": held}
+    if held:
+        return {"consult": True, "reason": f"{len(held)} images not held by two strong pairs", "weakly_held": held}
+    return {"consult": False, "reason": "strong pairs hold every image", "weakly_held": []}
+
+
+def skip_networks(cfg):
+    """``cfg`` with its ``auto`` network settings resolved to the classical path (explicit ones kept)."""
+    return cfg.replace(networks={"refine": "off" if cfg.networks.refine == "auto" else cfg.networks.refine},
+                       rotation={"method": "irls" if cfg.rotation.method == "auto" else cfg.rotation.method})
 
 
 def resolve_networks(cfg, num_images: int, preload=None) -> tuple[dict | None, Any, list[str]]:

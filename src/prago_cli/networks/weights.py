@@ -99,15 +99,12 @@ def read_manifest(folder: Path) -> dict[str, Any]:
     return manifest
 
 
-def load_modules(folder: Path | None = None, names: tuple[str, ...] = ("refine", "rago")) -> dict[str, Any]:
-    """Load and checksum-verify the scripted modules; raises :class:`WeightsError` if missing or corrupt."""
-    import torch
-
-    folder = Path(folder) if folder is not None else default_weights_dir()
-    if folder is None:
-        raise WeightsError("no network weights found (set PRAGO_WEIGHTS_DIR or reinstall prago)")
+def verify_weights(folder: Path, names: tuple[str, ...] = ("refine", "rago")) -> tuple[dict[str, Any], dict[str, Path]]:
+    """The manifest of ``folder`` and the file of each module in ``names``, every file present and matching its
+    checksum (no torch: a run that may not need the networks still rejects bad weights before any work).
+    Raises :class:`WeightsError` naming the file."""
     manifest = read_manifest(folder)
-    out: dict[str, Any] = {}
+    paths: dict[str, Path] = {}
     for name in names:
         entry = manifest.get("modules", {}).get(name)
         if entry is None:
@@ -117,6 +114,21 @@ def load_modules(folder: Path | None = None, names: tuple[str, ...] = ("refine",
             raise WeightsError(f"weights file missing ({entry['file']})", path=path)
         if sha256(path) != entry["sha256"]:
             raise WeightsError("checksum mismatch: the weights file is corrupt or was replaced", path=path)
+        paths[name] = path
+    return manifest, paths
+
+
+def load_modules(folder: Path | None = None, names: tuple[str, ...] = ("refine", "rago")) -> dict[str, Any]:
+    """Load and checksum-verify the scripted modules; raises :class:`WeightsError` if missing or corrupt."""
+    import torch
+
+    folder = Path(folder) if folder is not None else default_weights_dir()
+    if folder is None:
+        raise WeightsError("no network weights found (set PRAGO_WEIGHTS_DIR or reinstall prago)")
+    manifest, paths = verify_weights(folder, names)
+    out: dict[str, Any] = {}
+    for name in names:
+        path = paths[name]
         try:
             module = torch.jit.load(str(path), map_location="cpu")
         except Exception as err:  # noqa: BLE001 - a file that passes the checksum but does not load

@@ -35,6 +35,16 @@ def wants_networks(refine: str, rotation_method: str) -> bool:
     return refine != "off" or rotation_method in ("auto", "prago")
 
 
+def loads_early(cfg) -> bool:
+    """Whether a run with ``cfg`` (a :class:`~prago_cli.config.RunConfig`) starts loading the networks before its
+    first stage: when they were asked for (``networks.refine=on``, ``rotation.method=prago``) or are consulted on
+    every graph (``networks.consult=always``). Otherwise the run decides after its view graph
+    (:func:`~prago_cli.networks.guard.consult_decision`) and loads them only if they are needed."""
+    if not wants_networks(cfg.networks.refine, cfg.rotation.method):
+        return False
+    return cfg.networks.refine == "on" or cfg.rotation.method == "prago" or cfg.networks.consult == "always"
+
+
 def weights_folder(weights_dir: str | Path | None) -> Path | None:
     """The folder the weights load from: ``weights_dir`` when given, else the default one (or None)."""
     from prago_cli.networks.weights import default_weights_dir

@@ -342,9 +342,19 @@ def average_rotations(
             solutions.append(R)
     if len(solutions) == 1:
         return solutions[0]
+    if score is not None and n >= SPARSE_MIN_CAMERAS and len(solutions) > LARGE_GRAPH_FINALISTS:
+        # a large graph's starts end in many distinct solutions, and ``score`` (every pair's matches) costs
+        # seconds each: the best by the edges' consensus (milliseconds) go on to it
+        cons = np.array([consensus_score(R, edges, rel, w) for R in solutions])
+        keep = np.sort(np.argsort(-cons, kind="stable")[:LARGE_GRAPH_FINALISTS])
+        solutions = [solutions[k] for k in keep]
     scorer = score if score is not None else (lambda R: consensus_score(R, edges, rel, w))
     scores = [scorer(R) for R in solutions]
     return solutions[int(np.argmax(scores))]
+
+
+# On graphs of SPARSE_MIN_CAMERAS cameras or more, the solutions a caller's ``score`` judges: the best by consensus
+LARGE_GRAPH_FINALISTS = 4
 
 
 def _same_solution(A: np.ndarray, B: np.ndarray, tol_deg: float = 0.5) -> bool:
@@ -388,3 +398,5 @@ def matches_explained_score(
         return seen[key]
 
     return score
+
+

@@ -156,7 +156,7 @@ def pairs_between_parts(
 ) -> list[tuple[int, int]]:
     """The pairs whose images the strong tier of :func:`build_view_graph` leaves in different parts
     (empty when it holds every ``active`` image together), in pair order: the pairs that weak and attach
-    edges would otherwise decide on a handful of inliers.
+    edges would otherwise decide on a handful of inliers. Only pairs of ``pairs`` (those matched) are returned.
 
     A strong edge with fewer than ``bridge_min_inliers`` inliers that is the only link between two parts
     (a bridge: no cycle checks it) does not hold them together here: such single links are where a wrong
@@ -172,7 +172,8 @@ def pairs_between_parts(
                         and len(connected_components(n, [f for f in strong if f != e])) > n_parts}
         strong = [e for e in strong if e not in weak_bridges]
     part = {k: c for c, comp in enumerate(connected_components(n, strong)) for k in comp}
-    return [(i, j) for a, i in enumerate(active) for j in active[a + 1:] if part[i] != part[j]]
+    # only the pairs that were matched (all of them under exhaustive pairs; a pair selection leaves others out)
+    return [(i, j) for a, i in enumerate(active) for j in active[a + 1:] if part[i] != part[j] and (i, j) in pairs]
 
 
 def edge_arrays(

@@ -1,0 +1,212 @@
+"""``prago run`` against COLMAP's global SfM (GLOMAP) as whole processes on the same images and intrinsics.
+
+    python bench/bench_vs_glomap.py [--cases example tum dino:30 dino:100 dino:300] [--repeat 3] [--limit N]
+                                    [--prago-args "..."] [--glomap-max-images 100]
+
+Each measurement is one fresh process started as a user starts it, timed from outside: ``python -m prago_cli run
+IMAGES BOXES -o OUT -q`` with the ground-truth intrinsics, and ``bench/_glomap_process.py`` (pycolmap's
+``extract_features`` + ``match_exhaustive`` + ``global_mapping`` without its bundle adjustment, CPU, every thread:
+pycolmap's defaults). The two alternate (prago, GLOMAP, prago, GLOMAP, ...) ``--repeat`` times per case on the
+same machine. Per process: wall time, CPU time (user + system of the process and the children it waited for, from
+``wait4``) and peak memory (``wait4``'s maximum resident set; for prago also what ``prago_run.json`` records for its
+networks' worker, added); per case the medians and the median of the per-pair ratios prago / GLOMAP. Accuracy of
+both against the ground truth (``prago eval``'s numbers: mean rotation error of the registered images after the
+global alignment, the share of images registered in the largest model).
+
+Cases:
+- ``example``: the shipped 8-image example (``examples/tum_fr3_office``; needs only the repository).
+- ``tum`` / ``fountain``: the 20 seeded 8-image subsets of ``../shared/data/<set>/subsets.json`` (``--limit``);
+  one pair of processes per subset (``--repeat`` is per subset), the medians over the subsets.
+- ``dino:N``: N images of ``../shared/data/real_train/dino`` (363 views on a hemisphere, 640 x 480), evenly spaced
+  in name order; boxes from ``prago detect`` (made once for all 363 images, cached in ``.bench_cache``). GLOMAP runs
+  up to ``--glomap-max-images`` images (exhaustive matching of 300 images takes it most of an hour here); above
+  that only prago is timed and the table says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+from _common import ROOT, SHARED_DATA, cli_run, gt_intrinsics, link_subset, peak_total  # noqa: E402
+
+from prago_cli.evaluation import evaluate_model_dir, find_models  # noqa: E402
+
+EXAMPLE = ROOT / "examples" / "tum_fr3_office"
+EXAMPLE_INTRINSICS = ("PINHOLE", "535.4,539.2,320.1,247.6")
+
+
+def glomap_process(images: Path, work: Path, model: str, params: str, pairs: Path | None = None) -> dict:
+    """One GLOMAP process (``_glomap_process.py``): wall, CPU, peak memory."""
+    import shutil
+
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    cmd = [sys.executable, str(ROOT / "bench" / "_glomap_process.py"), str(images), str(work), model, params]
+    if pairs is not None:
+        cmd += ["--pairs", str(pairs)]
+    with open(work / "stderr.txt", "wb") as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    r = {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "peak_mb": usage.ru_maxrss / 1024.0}
+    if proc.returncode != 0:
+        r["error"] = ((work / "stderr.txt").read_text(errors="replace").strip().splitlines() or ["failed"])[-1]
+    return r
+
+
+def prago_process(images: Path, boxes: Path, out: Path, model: str, params: str, extra: list[str]) -> dict:
+    """One ``prago run`` process (``_common.cli_run``): wall, CPU, peak memory (process + networks' worker)."""
+    r = cli_run([str(images), str(boxes), "--camera-model", model, "--camera-params", params, *extra], out, check=False)
+    if "error" in r:
+        return r
+    r["peak_mb"] = peak_total(r)
+    return r
+
+
+def accuracy(gt: Path, out: Path, names: list[str]) -> dict:
+    try:
+        find_models(out)
+    except Exception:  # noqa: BLE001 - nothing reconstructed
+        return {"rot_mean_deg": None, "registered": 0.0}
+    ev = evaluate_model_dir(gt, out, names)
+    return {"rot_mean_deg": ev["rot_mean_deg"] if ev["n_registered"] else None, "registered": ev["n_registered"] / len(names),
+            "rot_median_deg": ev["rot_median_deg"]}
+
+
+def dino_case(n: int, work: Path) -> tuple[Path, Path, Path, list[str]]:
+    scene = SHARED_DATA / "real_train" / "dino"
+    if not scene.is_dir():
+        raise FileNotFoundError(scene)
+    boxes = work / "dino_boxes.json"
+    if not boxes.exists():
+        print(f"bench: prago detect on {scene / 'images'} (once, cached in {boxes})", file=sys.stderr, flush=True)
+        subprocess.run([sys.executable, "-m", "prago_cli", "detect", str(scene / "images"), "-o", str(boxes), "-q"], check=True)
+    names = sorted(p.name for p in (scene / "images").iterdir())
+    if n < len(names):
+        step = len(names) / n
+        names = [names[int(k * step)] for k in range(n)]
+    images = link_subset(scene / "images", names, work / f"dino_{n}" / "images")
+    return images, boxes, scene, names
+
+
+def measure_case(label: str, images: Path, boxes: Path, gt: Path, names: list[str], model: str, params: str, work: Path,
+                 repeat: int, extra: list[str], glomap: bool) -> dict:
+    rows = {"prago": [], "glomap": []}
+    for k in range(repeat):
+        rp = prago_process(images, boxes, work / "prago", model, params, extra)
+        rp.update(accuracy(gt, work / "prago", names) if "error" not in rp else {"rot_mean_deg": None, "registered": 0.0})
+        rows["prago"].append(rp)
+        if glomap:
+            rg = glomap_process(images, work / "glomap", model, params)
+            rg.update(accuracy(gt, work / "glomap" / "sparse", names) if "error" not in rg else {"rot_mean_deg": None, "registered": 0.0})
+            rows["glomap"].append(rg)
+        line = f"{label} #{k}: prago {rp['wall_s']:.2f} s" + (f", GLOMAP {rows['glomap'][-1]['wall_s']:.2f} s" if glomap else "")
+        print(line, file=sys.stderr, flush=True)
+    return rows
+
+
+def _med(xs):
+    xs = [x for x in xs if x is not None]
+    return statistics.median(xs) if xs else None
+
+
+def summarise(label: str, rows_list: list[dict]) -> dict:
+    """Medians over every measured process of the case (all subsets and repeats), and of the per-pair ratios."""
+    P = [r for rows in rows_list for r in rows["prago"]]
+    G = [r for rows in rows_list for r in rows["glomap"]]
+    out = {"case": label, "n_runs": len(P)}
+    for key in ("wall_s", "cpu_s", "peak_mb"):
+        out[f"prago_{key}"] = _med([r.get(key) for r in P])
+        out[f"glomap_{key}"] = _med([r.get(key) for r in G]) if G else None
+        ratios = [p[key] / g[key] for rows in rows_list for p, g in zip(rows["prago"], rows["glomap"])
+                  if p.get(key) and g.get(key) and "error" not in p and "error" not in g]
+        out[f"ratio_{key}"] = _med(ratios) if ratios else None
+    # accuracy: per subset (the first repeat: runs are deterministic), median over subsets
+    out["prago_rot_deg"] = _med([rows["prago"][0]["rot_mean_deg"] for rows in rows_list])
+    out["glomap_rot_deg"] = _med([rows["glomap"][0]["rot_mean_deg"] for rows in rows_list]) if G else None
+    out["prago_under5"] = statistics.mean([(rows["prago"][0]["rot_mean_deg"] or 1e9) < 5 for rows in rows_list])
+    out["glomap_under5"] = statistics.mean([(rows["glomap"][0]["rot_mean_deg"] or 1e9) < 5 for rows in rows_list]) if G else None
+    out["prago_registered"] = statistics.mean([rows["prago"][0]["registered"] for rows in rows_list])
+    out["glomap_registered"] = statistics.mean([rows["glomap"][0]["registered"] for rows in rows_list]) if G else None
+    return out
+
+
+def print_table(summaries: list[dict]) -> None:
+    f = lambda v, nd=2: "-" if v is None else f"{v:.{nd}f}"  # noqa: E731
+    pct = lambda v: "-" if v is None else f"{100 * v:.0f} %"  # noqa: E731
+    print("| case | runs | wall prago / GLOMAP (s) | ratio | CPU prago / GLOMAP (s) | ratio | peak prago / GLOMAP (MiB) | ratio "
+          "| rotation error prago / GLOMAP (deg) | under 5 deg | registered |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for s in summaries:
+        print(f"| {s['case']} | {s['n_runs']} | {f(s['prago_wall_s'])} / {f(s['glomap_wall_s'])} | {f(s['ratio_wall_s'])}x "
+              f"| {f(s['prago_cpu_s'])} / {f(s['glomap_cpu_s'])} | {f(s['ratio_cpu_s'])}x "
+              f"| {f(s['prago_peak_mb'], 0)} / {f(s['glomap_peak_mb'], 0)} | {f(s['ratio_peak_mb'])}x "
+              f"| {f(s['prago_rot_deg'], 3)} / {f(s['glomap_rot_deg'], 3)} | {pct(s['prago_under5'])} / {pct(s['glomap_under5'])} "
+              f"| {pct(s['prago_registered'])} / {pct(s['glomap_registered'])} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", nargs="+", default=["example", "tum"])
+    ap.add_argument("--repeat", type=int, default=3, help="pairs of processes per case (per subset for tum / fountain)")
+    ap.add_argument("--limit", type=int, default=None, help="first N subsets of tum / fountain")
+    ap.add_argument("--prago-args", default="", help="extra options of prago run, e.g. \"--no-refine\"")
+    ap.add_argument("--glomap-max-images", type=int, default=100)
+    ap.add_argument("--workdir", type=Path, default=ROOT / ".bench_cache" / "vs_glomap")
+    ap.add_argument("--json", type=Path, default=None, help="also write every measurement here")
+    args = ap.parse_args()
+    extra = shlex.split(args.prago_args)
+    summaries, raw = [], {}
+    for case in args.cases:
+        work = args.workdir / case.replace(":", "_")
+        if case == "example":
+            names = sorted(p.name for p in (EXAMPLE / "images").iterdir())
+            rows = [measure_case(case, EXAMPLE / "images", EXAMPLE / "boxes.json", EXAMPLE / "gt", names, *EXAMPLE_INTRINSICS,
+                                 work, args.repeat, extra, True)]
+        elif case in ("tum", "fountain"):
+            dataset = SHARED_DATA / ("tum_fr3_office" if case == "tum" else "strecha_fountain")
+            if not dataset.is_dir():
+                print(f"bench: {dataset} is absent (../shared/data is not part of this repository); case {case} skipped", file=sys.stderr)
+                continue
+            model, params = gt_intrinsics(dataset)
+            params_s = ",".join(f"{p:g}" for p in params)
+            subsets = sorted(json.loads((dataset / "subsets.json").read_text())["subsets"].items())[: args.limit]
+            rows = []
+            for gid, names in subsets:
+                images = link_subset(dataset / "images", names, work / gid / "images")
+                rows.append(measure_case(f"{case} {gid}", images, dataset / "boxes.json", dataset / "gt", names, model, params_s,
+                                         work / gid, args.repeat, extra, True))
+        elif case.startswith("dino:"):
+            n = int(case.split(":")[1])
+            try:
+                images, boxes, scene, names = dino_case(n, args.workdir)
+            except FileNotFoundError as err:
+                print(f"bench: {err} is absent (../shared/data is not part of this repository); case {case} skipped", file=sys.stderr)
+                continue
+            model, params = gt_intrinsics(scene)
+            params_s = ",".join(f"{p:g}" for p in params)
+            rows = [measure_case(case, images, boxes, scene / "gt", names, model, params_s, work, args.repeat, extra,
+                                 n <= args.glomap_max_images)]
+        else:
+            raise SystemExit(f"bench: unknown case {case!r} (example, tum, fountain, dino:N)")
+        raw[case] = rows
+        summaries.append(summarise(case, rows))
+    print_table(summaries)
+    if args.json:
+        args.json.write_text(json.dumps({"summaries": summaries, "runs": raw}, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
