@@ -3,7 +3,8 @@
     python bench/bench_networks.py [--repeats 8] [--cameras 200] [--weights DIR] [--json FILE]
 
 1. **The shipped example** (``examples/tum_fr3_office``, 8 images, in the repository): ``prago run`` with
-   the networks (the default) and with the classical path (``--no-refine --rotation-averaging irls``),
+   the networks (``--set networks.consult=always``: the default consults them only where the view graph needs
+   them, which the example's does not) and with the classical path (``--no-refine --rotation-averaging irls``),
    each ``--repeats`` times, the two alternating, each run the real command line in a fresh process
    (``python -m prago_cli run``, nothing of the bench inside it). Reported: process wall time seen from
    outside (mean and median), CPU time (the process and its worker), the refinement stage, the
@@ -42,7 +43,8 @@ PARAMS = "535.4,539.2,320.1,247.6"
 def example_runs(repeats: int, weights: Path | None, workdir: Path) -> dict:
     out = {}
     extra_w = ["--weights", str(weights)] if weights else []
-    paths = (("networks", []), ("classical", ["--no-refine", "--rotation-averaging", "irls"]))
+    # the example's strong pairs hold every image, so by default its run does not consult the networks: ask for them
+    paths = (("networks", ["--set", "networks.consult=always"]), ("classical", ["--no-refine", "--rotation-averaging", "irls"]))
     runs_of: dict[str, list[dict]] = {label: [] for label, _ in paths}
     for k in range(repeats):  # the two paths alternate, so that drift in the machine's load hits both alike
         for label, flags in paths:

@@ -1,7 +1,8 @@
 """``prago run`` against COLMAP's global SfM (GLOMAP) as whole processes on the same images and intrinsics.
 
     python bench/bench_vs_glomap.py [--cases example tum dino:30 dino:100 dino:300] [--repeat 3] [--limit N]
-                                    [--prago-args "..."] [--glomap-max-images 100]
+                                    [--prago-args "..."] [--glomap-max-images 300] [--exhaustive-at 100]
+                                    [--plot docs/images/scale.png] [--json FILE]
 
 Each measurement is one fresh process started as a user starts it, timed from outside: ``python -m prago_cli run
 IMAGES BOXES -o OUT -q`` with the ground-truth intrinsics, and ``bench/_glomap_process.py`` (pycolmap's
@@ -19,8 +20,11 @@ Cases:
   one pair of processes per subset (``--repeat`` is per subset), the medians over the subsets.
 - ``dino:N``: N images of ``../shared/data/real_train/dino`` (363 views on a hemisphere, 640 x 480), evenly spaced
   in name order; boxes from ``prago detect`` (made once for all 363 images, cached in ``.bench_cache``). GLOMAP runs
-  up to ``--glomap-max-images`` images (exhaustive matching of 300 images takes it most of an hour here); above
-  that only prago is timed and the table says so.
+  up to ``--glomap-max-images`` images (exhaustive matching); above that only prago is timed and the table says so.
+  ``--exhaustive-at N``: prago with ``--pairs exhaustive`` on dino:N too (one run), against its default pairs.
+
+With two or more dino cases: the exponent of prago's wall time in the number of images (least squares on
+log-log, over every dino case), and with ``--plot`` a log-log picture of both tools' wall times.
 """
 
 from __future__ import annotations
@@ -157,19 +161,63 @@ def print_table(summaries: list[dict]) -> None:
               f"| {pct(s['prago_registered'])} / {pct(s['glomap_registered'])} |")
 
 
+def report_scaling(scale: list[dict], plot: Path | None) -> None:
+    """The fitted exponent of wall time in the number of images (both tools), and optionally the plot."""
+    import numpy as np
+
+    n = np.array([int(s["case"].split(":")[1]) for s in scale], dtype=float)
+    print()
+    for tool in ("prago", "glomap"):
+        t = np.array([s[f"{tool}_wall_s"] or np.nan for s in scale], dtype=float)
+        ok = np.isfinite(t)
+        if ok.sum() >= 2:
+            slope = np.polyfit(np.log(n[ok]), np.log(t[ok]), 1)[0]
+            print(f"{'prago' if tool == 'prago' else 'GLOMAP'}: wall time grows as n^{slope:.2f} from {int(n[ok].min())} to "
+                  f"{int(n[ok].max())} images (least squares on log-log, {int(ok.sum())} sizes)")
+    if plot is not None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(5, 3.6))
+        for tool, style in (("prago", "o-"), ("glomap", "s--")):
+            t = [s[f"{tool}_wall_s"] for s in scale]
+            pts = [(a, b) for a, b in zip(n, t) if b]
+            if pts:
+                ax.loglog(*zip(*pts), style, label="prago run" if tool == "prago" else "GLOMAP (no BA)")
+        from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+        ax.set_xticks(n)
+        ax.set_yticks([y for y in (0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500) if ax.get_ylim()[0] <= y <= ax.get_ylim()[1]])
+        for axis in (ax.xaxis, ax.yaxis):
+            axis.set_major_formatter(ScalarFormatter())
+            axis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel("images (dino, real_train)")
+        ax.set_ylabel("process wall time (s)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(plot, dpi=110)
+        print(f"plot: {plot}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", nargs="+", default=["example", "tum"])
     ap.add_argument("--repeat", type=int, default=3, help="pairs of processes per case (per subset for tum / fountain)")
     ap.add_argument("--limit", type=int, default=None, help="first N subsets of tum / fountain")
     ap.add_argument("--prago-args", default="", help="extra options of prago run, e.g. \"--no-refine\"")
-    ap.add_argument("--glomap-max-images", type=int, default=100)
+    ap.add_argument("--glomap-max-images", type=int, default=300)
+    ap.add_argument("--exhaustive-at", type=int, nargs="*", default=[], help="dino sizes also run with --pairs exhaustive")
+    ap.add_argument("--plot", type=Path, default=None, help="log-log plot of the dino cases' wall times (needs matplotlib)")
     ap.add_argument("--workdir", type=Path, default=ROOT / ".bench_cache" / "vs_glomap")
     ap.add_argument("--json", type=Path, default=None, help="also write every measurement here")
     args = ap.parse_args()
     extra = shlex.split(args.prago_args)
     summaries, raw = [], {}
     for case in args.cases:
+        later: list[dict] = []
         work = args.workdir / case.replace(":", "_")
         if case == "example":
             names = sorted(p.name for p in (EXAMPLE / "images").iterdir())
@@ -199,11 +247,20 @@ def main() -> None:
             params_s = ",".join(f"{p:g}" for p in params)
             rows = [measure_case(case, images, boxes, scene / "gt", names, model, params_s, work, args.repeat, extra,
                                  n <= args.glomap_max_images)]
+            if n in args.exhaustive_at:
+                rx = prago_process(images, boxes, work / "prago_exhaustive", model, params_s, [*extra, "--pairs", "exhaustive"])
+                rx.update(accuracy(scene / "gt", work / "prago_exhaustive", names) if "error" not in rx else {"rot_mean_deg": None, "registered": 0.0})
+                raw[f"{case} exhaustive"] = [{"prago": [rx], "glomap": []}]
+                later.append(summarise(f"{case}, prago --pairs exhaustive", [{"prago": [rx], "glomap": []}]))
         else:
             raise SystemExit(f"bench: unknown case {case!r} (example, tum, fountain, dino:N)")
         raw[case] = rows
         summaries.append(summarise(case, rows))
+        summaries += later
     print_table(summaries)
+    scale = [s for s in summaries if s["case"].startswith("dino:") and "," not in s["case"]]
+    if len(scale) >= 2:
+        report_scaling(scale, args.plot)
     if args.json:
         args.json.write_text(json.dumps({"summaries": summaries, "runs": raw}, indent=1, default=float))
 

@@ -342,7 +342,7 @@ def average_rotations(
             solutions.append(R)
     if len(solutions) == 1:
         return solutions[0]
-    if score is not None and n >= SPARSE_MIN_CAMERAS and len(solutions) > LARGE_GRAPH_FINALISTS:
+    if score is not None and n >= FINALISTS_MIN_CAMERAS and len(solutions) > LARGE_GRAPH_FINALISTS:
         # a large graph's starts end in many distinct solutions, and ``score`` (every pair's matches) costs
         # seconds each: the best by the edges' consensus (milliseconds) go on to it
         cons = np.array([consensus_score(R, edges, rel, w) for R in solutions])
@@ -353,7 +353,9 @@ def average_rotations(
     return solutions[int(np.argmax(scores))]
 
 
-# On graphs of SPARSE_MIN_CAMERAS cameras or more, the solutions a caller's ``score`` judges: the best by consensus
+# On graphs of FINALISTS_MIN_CAMERAS cameras or more (above the 5-30 images every recorded result has), the
+# solutions a caller's ``score`` judges: the best LARGE_GRAPH_FINALISTS by consensus
+FINALISTS_MIN_CAMERAS = 31
 LARGE_GRAPH_FINALISTS = 4
 
 
