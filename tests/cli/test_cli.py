@@ -407,3 +407,35 @@ def test_help_lists_every_command_and_the_lab_loads_on_demand():
         assert f"  {name} " in res.output
     res = invoke(["synth", "--help"])
     assert res.exit_code == 0 and "graphs" in res.output
+
+
+def test_pairs_option_file_retrieval_and_errors(tmp_path):
+    names = sorted(p.name for p in (EXAMPLE / "images").iterdir())
+    pairs_file = tmp_path / "pairs.txt"
+    # a chain plus a few chords: every image in one graph, 11 of the 28 pairs
+    chosen = [(names[k], names[k + 1]) for k in range(7)] + [(names[0], names[2]), (names[3], names[5]), (names[4], names[6]), (names[5], names[7])]
+    pairs_file.write_text("".join(f"{a} {b}\n" for a, b in chosen))
+    out = tmp_path / "from_file"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--pairs", pairs_file, "-q"])
+    assert res.exit_code == 0, res.output
+    report = json.loads((out / "prago_run.json").read_text())
+    assert report["stats"]["pair_selection"] == {"method": "file", "num_pairs": 11, "num_exhaustive": 28}
+    assert report["stats"]["num_pairs"] == 11 and report["config"]["pairs"]["file"] == str(pairs_file.resolve())
+    assert report["num_registered"] >= 6
+    # retrieval on 8 images: each image's 3 most similar plus a spanning tree, fewer than all 28 pairs
+    out = tmp_path / "retrieval"
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", out, *INTRINSICS, "--pairs", "retrieval",
+                  "--set", "pairs.num_neighbours=3", "-q"])
+    assert res.exit_code == 0, res.output
+    sel = json.loads((out / "prago_run.json").read_text())["stats"]["pair_selection"]
+    assert sel["method"] == "retrieval" and 7 <= sel["num_pairs"] < 28
+    # bad pairs files: one line naming the file, exit 3, nothing written
+    for text, what in ((f"{names[0]} nothere.png\n", "no image 'nothere.png'"), (f"{names[0]}\n", "expected two image names")):
+        pairs_file.write_text(text)
+        bad = tmp_path / "bad"
+        res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", bad, *INTRINSICS, "--pairs", pairs_file])
+        assert res.exit_code == EXIT_INPUT
+        line = _one_line_error(res)
+        assert str(pairs_file) in line and what in line and not bad.exists()
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", tmp_path / "x", *INTRINSICS, "--pairs", tmp_path / "missing.txt"])
+    assert res.exit_code == EXIT_INPUT and "pairs file not found" in _one_line_error(res)
