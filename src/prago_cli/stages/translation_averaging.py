@@ -292,11 +292,8 @@ def _bata_lm(n: int, edges: np.ndarray, v: np.ndarray, w_edge: np.ndarray, c: np
     def cost_of(x: np.ndarray) -> float:
         return float(np.sum(w_edge * _huber(bata_residuals(x, edges, v), thr)[0]))
 
-    c = normalised(np.asarray(c, dtype=np.float64))
-    cost = cost_of(c)
-    lam = LM_INITIAL_DAMPING
-    for _ in range(cfg.outer_iters):
-        D = c[ei] - c[ej]
+    def linearise(x: np.ndarray):
+        D = x[ei] - x[ej]
         n2 = np.maximum((D**2).sum(1), 1e-300)
         dot = (D * v).sum(1)
         d = np.where(dot > 0, dot / n2, 0.0)
@@ -310,15 +307,35 @@ def _bata_lm(n: int, edges: np.ndarray, v: np.ndarray, w_edge: np.ndarray, c: np
         diag = H.diagonal()
         floor = BATA_RIDGE * max(float(diag.mean()), 1e-12)
         rhs = -g.reshape(-1)[keep]
+
+        def step(lam: float) -> np.ndarray:
+            dx = np.zeros(3 * n)
+            dx[keep] = splu((H + diags(lam * diag + floor)).tocsc()).solve(rhs)
+            return normalised(x + dx.reshape(n, 3))
+
+        return step
+
+    return levenberg_marquardt(normalised(np.asarray(c, dtype=np.float64)), linearise, cost_of, cfg.lm_tol, cfg.outer_iters)
+
+
+def levenberg_marquardt(x, linearise, cost_of, tol: float, max_iters: int):
+    """Levenberg-Marquardt's outer loop (BATA's LM solver and the point positioning share it).
+
+    ``linearise(x)`` builds the normal equations at ``x`` and returns ``step(lam)``, the candidate of one damped
+    step; a candidate of lower ``cost_of`` is taken and the damping lowered, else the damping raised and the
+    step retried (``LM_MAX_RETRIES`` times, then the loop ends). Stops when the relative decrease is under ``tol``
+    or after ``max_iters`` steps. Returns the last accepted ``x``."""
+    cost = cost_of(x)
+    lam = LM_INITIAL_DAMPING
+    for _ in range(max_iters):
+        step = linearise(x)
         converged = False
         for _attempt in range(LM_MAX_RETRIES):
-            step = np.zeros(3 * n)
-            step[keep] = splu((H + diags(lam * diag + floor)).tocsc()).solve(rhs)
-            c_new = normalised(c + step.reshape(n, 3))
-            new_cost = cost_of(c_new)
+            x_new = step(lam)
+            new_cost = cost_of(x_new)
             if new_cost < cost:
-                converged = (cost - new_cost) <= cfg.lm_tol * max(cost, 1e-300)
-                c, cost = c_new, new_cost
+                converged = (cost - new_cost) <= tol * max(cost, 1e-300)
+                x, cost = x_new, new_cost
                 lam = max(lam / LM_DAMPING_DOWN, LM_MIN_DAMPING)
                 break
             lam *= LM_DAMPING_UP
@@ -326,7 +343,7 @@ def _bata_lm(n: int, edges: np.ndarray, v: np.ndarray, w_edge: np.ndarray, c: np
             break
         if converged:
             break
-    return c
+    return x
 
 
 def weakly_constrained(n: int, edges: np.ndarray) -> list[int]:
@@ -395,25 +412,18 @@ def refine_positions_with_points(
         return None
     prob = _PositioningProblem(rotations, sel, bearings, cam_edges, cam_dirs, cfg)
     c = np.asarray(centres, dtype=np.float64).copy()
-    X = prob.triangulate(c)
-    cost = prob.cost(c, X)
-    lam = LM_INITIAL_DAMPING
-    for _ in range(cfg.max_iters):
-        H = prob.normal_equations(c, X)
-        for _attempt in range(LM_MAX_RETRIES):
+
+    def linearise(state):
+        c0, X0 = state
+        H = prob.normal_equations(c0, X0)
+
+        def step(lam: float):
             dc, dX = prob.solve(H, lam)
-            c_new, X_new = c + dc, X + dX
-            new_cost = prob.cost(c_new, X_new)
-            if new_cost < cost:
-                converged = (cost - new_cost) <= cfg.tol * max(cost, 1e-300)
-                c, X, cost = c_new, X_new, new_cost
-                lam = max(lam / LM_DAMPING_DOWN, LM_MIN_DAMPING)
-                break
-            lam *= LM_DAMPING_UP
-        else:
-            break
-        if converged:
-            break
+            return c0 + dc, X0 + dX
+
+        return step
+
+    c, X = levenberg_marquardt((c, prob.triangulate(c)), linearise, lambda state: prob.cost(*state), cfg.tol, cfg.max_iters)
     if not np.all(np.isfinite(c)):
         return None
     c = c - c.mean(0)
