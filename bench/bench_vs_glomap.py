@@ -49,8 +49,8 @@ EXAMPLE = ROOT / "examples" / "tum_fr3_office"
 EXAMPLE_INTRINSICS = ("PINHOLE", "535.4,539.2,320.1,247.6")
 
 
-def glomap_process(images: Path, work: Path, model: str, params: str, pairs: Path | None = None) -> dict:
-    """One GLOMAP process (``_glomap_process.py``): wall, CPU, peak memory."""
+def glomap_process(images: Path, work: Path, model: str, params: str, pairs: Path | None = None, ba: bool = False) -> dict:
+    """One GLOMAP process (``_glomap_process.py``; ``ba``: with its bundle adjustment): wall, CPU, peak memory."""
     import shutil
 
     shutil.rmtree(work, ignore_errors=True)
@@ -58,6 +58,8 @@ def glomap_process(images: Path, work: Path, model: str, params: str, pairs: Pat
     cmd = [sys.executable, str(ROOT / "bench" / "_glomap_process.py"), str(images), str(work), model, params]
     if pairs is not None:
         cmd += ["--pairs", str(pairs)]
+    if ba:
+        cmd.append("--ba")
     with open(work / "stderr.txt", "wb") as err:
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)

@@ -1,0 +1,176 @@
+"""Bundle adjustment from prago's start against COLMAP's global mapper with its own bundle adjustment (issue #20).
+
+    python bench/bench_ba.py [--sets tum fountain fountain_sizes templeRing dtu_scan65 ethiopianHead]
+                             [--limit N] [--per-scene 5] [--json FILE]
+
+Per graph (known intrinsics, the same images for every pipeline), each a fresh process:
+- ``prago init``: ``prago run`` (defaults);
+- ``prago --bundle-adjust``: ``prago run --bundle-adjust``;
+- ``colmap bundle_adjuster`` on ``prago init``'s ``OUT/0`` (Debian's COLMAP 3.8, intrinsics fixed:
+  ``--BundleAdjustment.refine_focal_length 0 --BundleAdjustment.refine_extra_params 0``, as ``prago run`` prints);
+- ``GLOMAP + BA``: pycolmap's ``extract_features`` + ``match_exhaustive`` + ``global_mapping`` with its bundle
+  adjustment and retriangulation (``_glomap_process.py --ba``).
+Reported per pipeline: mean rotation error and mean camera-centre error of the graph (``prago eval``'s, after the
+global alignment / Sim(3)), images registered, mean track length, observations and the mean reprojection error of
+the model (pycolmap's). Per set: medians over the graphs where prago and GLOMAP + BA register every image, the
+ratios that issue #20 asks for, and on how many graphs ``--bundle-adjust`` ends with a larger rotation error than
+its start.
+
+Sets: ``tum`` / ``fountain``: the 20 seeded 8-image subsets of ``../shared/data/<set>/subsets.json``;
+``fountain_sizes``: fountain's first 5, 8 and all 11 images; a ``real_train`` scene name: ``--per-scene`` graphs
+of 8 consecutive images (in name order, evenly spaced starts) with boxes from ``prago detect`` (cached).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+from _common import ROOT, SHARED_DATA, gt_intrinsics, link_subset  # noqa: E402
+from bench_vs_glomap import glomap_process, prago_process  # noqa: E402
+
+from prago_cli.evaluation import evaluate_model_dir, find_models  # noqa: E402
+
+PIPELINES = ("prago init", "prago --bundle-adjust", "colmap bundle_adjuster", "GLOMAP + BA")
+
+
+def model_stats(model_dir: Path) -> dict:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    rec.update_point_3d_errors()  # colmap 3.8's bundle_adjuster leaves the points' stored errors as they were
+    obs = sum(p.track.length() for p in rec.points3D.values())
+    return {"track_length": rec.compute_mean_track_length() if rec.num_points3D() else None, "observations": obs,
+            "reproj_px": rec.compute_mean_reprojection_error() if rec.num_points3D() else None, "points": rec.num_points3D()}
+
+
+def score(gt: Path, out: Path, names: list[str]) -> dict:
+    try:
+        models = find_models(out)
+    except Exception:  # noqa: BLE001 - nothing reconstructed
+        return {"registered": 0.0}
+    ev = evaluate_model_dir(gt, out, names)
+    r = {"registered": ev["n_registered"] / len(names), "rot_deg": ev["rot_mean_deg"], "pos": ev["pos_mean_m"]}
+    r.update(model_stats(models[ev["best_model"]]))
+    return r
+
+
+def colmap_bundle_adjuster(src: Path, dst: Path) -> bool:
+    if shutil.which("colmap") is None:
+        return False
+    shutil.rmtree(dst, ignore_errors=True)
+    dst.mkdir(parents=True)
+    proc = subprocess.run(["colmap", "bundle_adjuster", "--input_path", str(src), "--output_path", str(dst),
+                           "--BundleAdjustment.refine_focal_length", "0", "--BundleAdjustment.refine_extra_params", "0"],
+                          capture_output=True, text=True)
+    return proc.returncode == 0
+
+
+def run_graph(images: Path, boxes: Path, gt: Path, names: list[str], model: str, params: str, work: Path) -> dict:
+    out = {}
+    r = prago_process(images, boxes, work / "init", model, params, [])
+    out["prago init"] = score(gt, work / "init", names) if "error" not in r else {"registered": 0.0}
+    r = prago_process(images, boxes, work / "ba", model, params, ["--bundle-adjust"])
+    out["prago --bundle-adjust"] = score(gt, work / "ba", names) if "error" not in r else {"registered": 0.0}
+    ok = (work / "init" / "0").is_dir() and colmap_bundle_adjuster(work / "init" / "0", work / "colmap_ba" / "0")
+    out["colmap bundle_adjuster"] = score(gt, work / "colmap_ba", names) if ok else {"registered": 0.0}
+    g = glomap_process(images, work / "glomap", model, params, ba=True)
+    out["GLOMAP + BA"] = score(gt, work / "glomap" / "sparse", names) if "error" not in g else {"registered": 0.0}
+    return out
+
+
+def graphs_of(set_name: str, args) -> tuple[Path, Path, list[tuple[str, list[str]]]]:
+    """(dataset folder, boxes file, [(graph id, image names)])."""
+    if set_name in ("tum", "fountain", "fountain_sizes"):
+        ds = SHARED_DATA / ("tum_fr3_office" if set_name == "tum" else "strecha_fountain")
+        if set_name == "fountain_sizes":
+            names = sorted(p.name for p in (ds / "images").iterdir())
+            return ds, ds / "boxes.json", [(f"first{k}", names[:k]) for k in (5, 8, 11)]
+        subsets = sorted(json.loads((ds / "subsets.json").read_text())["subsets"].items())[: args.limit]
+        return ds, ds / "boxes.json", subsets
+    ds = SHARED_DATA / "real_train" / set_name
+    boxes = args.workdir / f"{set_name}_boxes.json"
+    if not boxes.exists():
+        boxes.parent.mkdir(parents=True, exist_ok=True)
+        subprocess.run([sys.executable, "-m", "prago_cli", "detect", str(ds / "images"), "-o", str(boxes), "-q"], check=True)
+    names = sorted(p.name for p in (ds / "images").iterdir())
+    starts = [int(k * (len(names) - 8) / max(1, args.per_scene - 1)) for k in range(args.per_scene)]
+    return ds, boxes, [(f"w{s:03d}", names[s : s + 8]) for s in starts]
+
+
+def med(xs):
+    xs = [x for x in xs if x is not None]
+    return statistics.median(xs) if xs else None
+
+
+def summarise(name: str, rows: list[dict]) -> dict:
+    both = [r for r in rows if r["prago init"].get("registered") == 1.0 and r["GLOMAP + BA"].get("registered") == 1.0
+            and r["prago --bundle-adjust"].get("registered") == 1.0]
+    s = {"set": name, "graphs": len(rows), "both_register": len(both)}
+    for p in PIPELINES:
+        for k in ("rot_deg", "pos", "track_length", "observations", "reproj_px"):
+            s[f"{p}|{k}"] = med([r[p].get(k) for r in both])
+    if both:
+        s["ratio_rot"] = s["prago --bundle-adjust|rot_deg"] / s["GLOMAP + BA|rot_deg"]
+        s["ratio_pos"] = s["prago --bundle-adjust|pos"] / s["GLOMAP + BA|pos"]
+        c = s["colmap bundle_adjuster|rot_deg"]
+        s["colmap_vs_ba_rot"] = None if c is None else c / s["prago --bundle-adjust|rot_deg"]
+        s["ba_worse"] = sum(1 for r in both if r["prago --bundle-adjust"]["rot_deg"] > r["prago init"]["rot_deg"])
+    return s
+
+
+def print_tables(summaries: list[dict]) -> None:
+    f = lambda v, nd=3: "-" if v is None else f"{v:.{nd}f}"  # noqa: E731
+    print("| set | graphs (both register) | pipeline | rotation error (deg) | centre error | track length | observations | reproj. error (px) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for s in summaries:
+        for p in PIPELINES:
+            print(f"| {s['set']} | {s['graphs']} ({s['both_register']}) | {p} | {f(s[p + '|rot_deg'])} | {f(s[p + '|pos'], 4)} "
+                  f"| {f(s[p + '|track_length'], 2)} | {f(s[p + '|observations'], 0)} | {f(s[p + '|reproj_px'], 3)} |")
+    print()
+    print("| set | prago --bundle-adjust / GLOMAP + BA: rotation | centre | colmap bundle_adjuster / --bundle-adjust: rotation | --bundle-adjust worse than its start |")
+    print("|---|---|---|---|---|")
+    for s in summaries:
+        if s["both_register"]:
+            print(f"| {s['set']} | {f(s['ratio_rot'], 2)}x | {f(s['ratio_pos'], 2)}x | {f(s['colmap_vs_ba_rot'], 2)}x "
+                  f"| {s['ba_worse']} of {s['both_register']} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sets", nargs="+", default=["tum", "fountain", "fountain_sizes", "templeRing", "dtu_scan65", "ethiopianHead"])
+    ap.add_argument("--limit", type=int, default=None, help="first N subsets of tum / fountain")
+    ap.add_argument("--per-scene", type=int, default=5, help="graphs per real_train scene")
+    ap.add_argument("--workdir", type=Path, default=ROOT / ".bench_cache" / "ba")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    if not SHARED_DATA.is_dir():
+        raise SystemExit(f"bench: {SHARED_DATA} is absent (../shared/data is not part of this repository); nothing measured")
+    summaries, raw = [], {}
+    for set_name in args.sets:
+        ds, boxes, graphs = graphs_of(set_name, args)
+        model, params = gt_intrinsics(ds)
+        params_s = ",".join(f"{p:g}" for p in params)
+        rows = []
+        for gid, names in graphs:
+            work = args.workdir / set_name / gid
+            images = link_subset(ds / "images", names, work / "images")
+            rows.append(run_graph(images, boxes, ds / "gt", names, model, params_s, work))
+            print(f"{set_name} {gid}: " + "  ".join(f"{p} {rows[-1][p].get('rot_deg', float('nan')):.3f}" for p in PIPELINES),
+                  file=sys.stderr, flush=True)
+        raw[set_name] = rows
+        summaries.append(summarise(set_name, rows))
+    print_tables(summaries)
+    if args.json:
+        args.json.write_text(json.dumps({"summaries": summaries, "graphs": raw}, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
