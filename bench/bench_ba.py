@@ -2,6 +2,7 @@
 
     python bench/bench_ba.py [--sets tum fountain fountain_sizes templeRing dtu_scan65 ethiopianHead]
                              [--limit N] [--per-scene 5] [--json FILE]
+    python bench/bench_ba.py --from-ground-truth [--sets tum fountain]   # after a run of the first form
 
 Per graph (known intrinsics, the same images for every pipeline), each a fresh process:
 - ``prago init``: ``prago run`` (defaults);
@@ -15,6 +16,10 @@ global alignment / Sim(3)), images registered, mean track length, observations a
 the model (pycolmap's). Per set: medians over the graphs where prago and GLOMAP + BA register every image, the
 ratios that issue #20 asks for, and on how many graphs ``--bundle-adjust`` ends with a larger rotation error than
 its start.
+
+``--from-ground-truth``: for every graph of the sets that the first form has run, prago init's tracks are
+re-triangulated (DLT) with the ground-truth poses and bundle-adjusted from there (pycolmap, Cauchy loss, intrinsics
+fixed, as ``--bundle-adjust``'s first round): where the observations' own optimum lies against the ground truth.
 
 Sets: ``tum`` / ``fountain``: the 20 seeded 8-image subsets of ``../shared/data/<set>/subsets.json``;
 ``fountain_sizes``: fountain's first 5, 8 and all 11 images; a ``real_train`` scene name: ``--per-scene`` graphs
@@ -143,6 +148,47 @@ def print_tables(summaries: list[dict]) -> None:
                   f"| {s['ba_worse']} of {s['both_register']} |")
 
 
+def ba_from_ground_truth(set_name: str, args) -> list[tuple[str, float, float]]:
+    """(graph, rotation error of prago's ``--bundle-adjust``, rotation error of BA started at the ground truth)."""
+    import numpy as np
+    import pycolmap
+
+    ds, _, graphs = graphs_of(set_name, args)
+    gt_poses = {im.name: im.cam_from_world() for im in pycolmap.Reconstruction(str(ds / "gt")).images.values()}
+    out = []
+    for gid, names in graphs:
+        work = args.workdir / set_name / gid
+        if not (work / "init" / "0").is_dir():
+            continue
+        rec = pycolmap.Reconstruction(str(work / "init" / "0"))
+        if rec.num_reg_images() != len(names):
+            continue
+        for frame in rec.frames.values():  # one image per frame (trivial rigs): the frame carries its pose
+            frame.rig_from_world = gt_poses[rec.images[next(iter(frame.data_ids)).id].name]
+        for point in rec.points3D.values():
+            rows = []
+            for el in point.track.elements:
+                im = rec.images[el.image_id]
+                P = np.asarray(rec.cameras[im.camera_id].calibration_matrix()) @ np.asarray(im.cam_from_world().matrix())
+                x, y = im.points2D[el.point2D_idx].xy
+                rows += [x * P[2] - P[0], y * P[2] - P[1]]
+            X = np.linalg.svd(np.array(rows))[2][-1]
+            point.xyz = X[:3] / X[3]
+        opts = pycolmap.BundleAdjustmentOptions()
+        opts.refine_focal_length = opts.refine_extra_params = opts.refine_principal_point = False
+        opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        opts.ceres.loss_function_scale = 1.0
+        opts.ceres.solver_options.num_threads = 1
+        pycolmap.bundle_adjustment(rec, opts)
+        dst = work / "ba_from_gt" / "0"
+        shutil.rmtree(dst.parent, ignore_errors=True)
+        dst.mkdir(parents=True)
+        rec.write(str(dst))
+        out.append((gid, score(ds / "gt", work / "ba", names).get("rot_deg"), score(ds / "gt", dst.parent, names)["rot_deg"]))
+        print(f"{set_name} {gid}: --bundle-adjust {out[-1][1]:.4f}, BA from the ground truth {out[-1][2]:.4f}", file=sys.stderr, flush=True)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sets", nargs="+", default=["tum", "fountain", "fountain_sizes", "templeRing", "dtu_scan65", "ethiopianHead"])
@@ -150,9 +196,18 @@ def main() -> None:
     ap.add_argument("--per-scene", type=int, default=5, help="graphs per real_train scene")
     ap.add_argument("--workdir", type=Path, default=ROOT / ".bench_cache" / "ba")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--from-ground-truth", action="store_true", help="BA of prago init's tracks started at the ground truth")
     args = ap.parse_args()
     if not SHARED_DATA.is_dir():
         raise SystemExit(f"bench: {SHARED_DATA} is absent (../shared/data is not part of this repository); nothing measured")
+    if args.from_ground_truth:
+        print("| set | graphs | median rotation error: `--bundle-adjust` from prago's start | BA from the ground truth |")
+        print("|---|---|---|---|")
+        for set_name in args.sets:
+            rows = ba_from_ground_truth(set_name, args)
+            if rows:
+                print(f"| {set_name} | {len(rows)} | {med([r[1] for r in rows]):.4f} | {med([r[2] for r in rows]):.4f} |")
+        return
     summaries, raw = [], {}
     for set_name in args.sets:
         ds, boxes, graphs = graphs_of(set_name, args)
