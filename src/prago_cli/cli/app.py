@@ -230,10 +230,15 @@ def _render_run(console, result, summary: dict, output: Path, verbose: int) -> N
     from rich.table import Table
 
     s = result.stats
+    sel = s.get("pair_selection") or {}
+    chosen = f" ({sel['method']}, of {sel['num_exhaustive']})" if sel and sel.get("method") != "exhaustive" else ""
     console.print(
-        f"{s['num_images']} images ({s['num_images_with_boxes']} with boxes), {s['num_pairs']} pairs, "
+        f"{s['num_images']} images ({s['num_images_with_boxes']} with boxes), {s['num_pairs']} pairs{chosen}, "
         f"{s['num_candidate_edges']} passed box matching and the 5-point check, {s['num_edges']} edges in the view graph"
     )
+    nets = s.get("networks") or {}
+    if verbose and "consulted" in nets:
+        console.print(f"PRAGO networks {'consulted' if nets['consulted'] else 'not consulted'}: {escape(nets['reason'])}", soft_wrap=True)
     affine = s.get("affine_pass") or {}
     if affine.get("pairs"):
         console.print(f"affine-simulated SIFT on the {affine['pairs']} pairs between the parts SIFT left apart "
