@@ -66,3 +66,15 @@ def test_the_readme_example_runs(tmp_path, monkeypatch, capsys):
     printed = capsys.readouterr().out.splitlines()
     assert printed[0].split()[0] == "8"  # registered images
     assert (tmp_path / "sparse" / "0" / "images.bin").is_file() and (tmp_path / "sparse" / "prago_run.json").is_file()
+
+
+def test_progress_reports_counts_for_every_long_stage():
+    """Long runs show per-stage counts (the CLI adds the time left): features per image, matching and two-view per
+    pair, rotation averaging per start, translation averaging per pair; each ends at done == total."""
+    seen: dict[str, list[tuple[int, int]]] = {}
+    cfg = RunConfig(seed=0).replace(cameras={"camera_model": "PINHOLE", "camera_params": (535.4, 539.2, 320.1, 247.6)})
+    prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", cfg, progress=lambda s, d, t: seen.setdefault(s, []).append((d, t)))
+    for stage, total in (("features", 8), ("matching", 28), ("two_view", 28), ("translation_averaging", 28)):
+        assert seen[stage][-1] == (total, total), stage
+    done, total = seen["rotation_averaging"][-1]
+    assert done == total and 1 < total <= cfg.rotation.num_hypotheses  # the distinct spanning trees tried

@@ -85,6 +85,12 @@ class _Timer:
 
         return _Ctx()
 
+    def counts(self, name: str) -> Callable[[int, int], None] | None:
+        """``progress(done, total)`` reporting for stage ``name`` (None without a progress callback)."""
+        if self.progress is None:
+            return None
+        return lambda done, total: self.progress(name, done, total)
+
 
 def _solid_parts(component: list[int], edges: list[tuple[int, int]], attach: set[tuple[int, int]]) -> list[list[int]]:
     """Parts of the component that solid (non-attach) edges hold together, largest first."""
@@ -120,7 +126,7 @@ def triangulate_model(
     return xyz, kept, errors, ambiguous, len(tracks)
 
 
-def _component_rotations(component, graph_edges, attach, ev: Evidence, cfg: RunConfig, nets):
+def _component_rotations(component, graph_edges, attach, ev: Evidence, cfg: RunConfig, nets, progress=None):
     """Rotation averaging of one component, the averaging network consulted where it runs.
 
     Returns (rotations in component order, the edges averaged, their (E, 2) local indices, their relative
@@ -136,7 +142,7 @@ def _component_rotations(component, graph_edges, attach, ev: Evidence, cfg: RunC
     parts = _solid_parts(component, graph_edges, attach)
     score = matches_explained_score(component, ev.matches, ev.normalised, ev.cameras, cfg.two_view, cfg.seed)
     classical = cfg.rotation if cfg.rotation.method != "prago" else dataclasses.replace(cfg.rotation, method="irls")
-    R_abs = average_rotations(len(component), idx, R_rel, w, classical, seed=cfg.seed, score=score)
+    R_abs = average_rotations(len(component), idx, R_rel, w, classical, seed=cfg.seed, score=score, progress=progress)
     decision = None
     if cfg.rotation.method == "prago" and nets is not None and "rago" in nets and len(idx):
         local_parts = [[local[g] for g in part] for part in parts]
@@ -165,10 +171,12 @@ def pose_component(component: list[int], graph: ViewGraph, ev: Evidence, cfg: Ru
     graph_edges = [e for e in graph.edges if e[0] in comp and e[1] in comp]
     attach = set(graph.attach_edges)
     with timer.stage("rotation_averaging"):
-        R_abs, ra_edges, idx, R_rel, parts, decision = _component_rotations(component, graph_edges, attach, ev, cfg, nets)
+        R_abs, ra_edges, idx, R_rel, parts, decision = _component_rotations(component, graph_edges, attach, ev, cfg, nets,
+                                                                            timer.counts("rotation_averaging"))
     with timer.stage("translation_averaging"):
         pos = position_cameras(component, R_abs, graph_edges, attach, ev.pairs, ev.matches, ev.normalised, ev.cameras, ev.features,
-                               cfg.two_view, cfg.view_graph.attach_min_inliers, cfg.translation, cfg.positioning, cfg.seed)
+                               cfg.two_view, cfg.view_graph.attach_min_inliers, cfg.translation, cfg.positioning, cfg.seed,
+                               progress=timer.counts("translation_averaging"))
     cam_from_world = {g: Rigid3(R_abs[k], -R_abs[k] @ pos.centres[k]) for k, g in enumerate(component)}
     weak = weakly_constrained(len(component), pos.edges)
     in_graph = set(graph_edges)

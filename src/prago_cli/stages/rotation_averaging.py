@@ -292,6 +292,7 @@ def average_rotations(
     cfg: RotationAveragingConfig = RotationAveragingConfig(),
     seed: int = 0,
     score: Callable[[np.ndarray], float] | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> np.ndarray:
     """Average relative rotations on a connected graph of ``n`` cameras.
 
@@ -305,6 +306,7 @@ def average_rotations(
         rel: (E, 3, 3) rotations of ``cam_j_from_cam_i``.
         weights: (E,) edge support (inlier counts); None for uniform.
         score: optional callable ``(n, 3, 3) cam_from_world rotations -> float`` (higher is better).
+        progress: optional ``progress(done, total)`` after each start.
 
     Returns:
         (n, 3, 3) ``cam_from_world`` rotations, gauge fixed by the best-connected camera.
@@ -340,6 +342,8 @@ def average_rotations(
         R = irls_rotation_averaging(n, edges, rel, w, cfg if k == 0 else no_l1, init=init)
         if not any(_same_solution(R, S) for S in solutions):
             solutions.append(R)
+        if progress is not None:
+            progress(k + 1, len(trees))
     if len(solutions) == 1:
         return solutions[0]
     if score is not None and n >= FINALISTS_MIN_CAMERAS and len(solutions) > LARGE_GRAPH_FINALISTS:

@@ -18,6 +18,7 @@ the averaged rotations, the fallbacks, BATA, then the point-based positioning), 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -563,12 +564,14 @@ def reestimate_directions(
     two_view_cfg,
     attach_min_inliers: int,
     seed: int,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[list[tuple[int, int]], list[np.ndarray], list[float], dict[tuple[int, int], np.ndarray]]:
     """Every pair's translation direction with the global rotations fixed (2-point RANSAC on all its putative
     matches, :func:`~prago_cli.stages.two_view.translation_given_rotation`): a pair whose 5-point rotation was
     wrong got a wrong t from it, and pairs the 5-point solver could not verify still carry a direction.
 
     A direction counts with ``two_view_cfg.min_inliers`` inliers (attach-tier pairs: ``attach_min_inliers``).
+    ``progress(done, total)``: every 50 pairs.
     Returns (local pairs, unit directions of ``cam_j_from_cam_i``, weights = inlier counts, global pair -> inliers).
     """
     from prago_cli.stages.two_view import DIRECTION_THRESHOLD_FACTOR, pair_seed, translation_given_rotation
@@ -576,9 +579,10 @@ def reestimate_directions(
     local = {g: k for k, g in enumerate(component)}
     comp = set(component)
     pairs_out, dirs, weights, inliers = [], [], [], {}
-    for (i, j), m in sorted(matches.items()):
-        if i not in comp or j not in comp or len(m) < two_view_cfg.min_matches:
-            continue
+    todo = [(p, m) for p, m in sorted(matches.items()) if p[0] in comp and p[1] in comp and len(m) >= two_view_cfg.min_matches]
+    for done, ((i, j), m) in enumerate(todo):
+        if progress is not None and done % 50 == 0:
+            progress(done, len(todo))
         R_ij = R_abs[local[j]] @ R_abs[local[i]].T
         focal = 0.5 * (cameras[i].mean_focal + cameras[j].mean_focal)
         t, inl = translation_given_rotation(normalised[i][m[:, 0]], normalised[j][m[:, 1]], R_ij, focal,
@@ -590,6 +594,8 @@ def reestimate_directions(
         dirs.append(t)
         weights.append(float(inl.sum()))
         inliers[(i, j)] = m[inl]
+    if progress is not None:
+        progress(len(todo), len(todo))
     return pairs_out, dirs, weights, inliers
 
 
@@ -608,6 +614,7 @@ def position_cameras(
     bata_cfg: BataConfig = BataConfig(),
     positioning_cfg: PointPositioningConfig = PointPositioningConfig(),
     seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
 ) -> Positions:
     """Camera centres of one component (global image indices) with its rotations ``R_abs`` (local order) fixed.
 
@@ -626,7 +633,7 @@ def position_cameras(
     """
     n = len(component)
     t_idx, v, t_w, t_inliers = direction_edges(component, R_abs, graph_edges, attach, pairs, matches, normalised, cameras,
-                                               two_view_cfg, attach_min_inliers, seed)
+                                               two_view_cfg, attach_min_inliers, seed, progress)
     centres = average_translations(n, t_idx, v, t_w, bata_cfg, seed=seed)
     out = Positions(centres=centres, edges=t_idx, directions=v, inliers=t_inliers)
     if positioning_cfg.enabled and n > 2:
@@ -649,6 +656,7 @@ def direction_edges(
     two_view_cfg,
     attach_min_inliers: int,
     seed: int,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[tuple[int, int], np.ndarray]]:
     """The edges BATA averages: :func:`reestimate_directions` for every pair, then, for a camera that no
     re-estimated direction reaches, its view-graph edges' 5-point directions. Returns (E, 2) local pairs, (E, 3)
@@ -657,7 +665,7 @@ def direction_edges(
 
     local = {g: k for k, g in enumerate(component)}
     t_pairs, t_dirs, t_w, t_inliers = reestimate_directions(component, R_abs, matches, normalised, cameras, attach, two_view_cfg,
-                                                            attach_min_inliers, seed)
+                                                            attach_min_inliers, seed, progress)
     sets = UnionFind(len(component))
     for a, b in t_pairs:
         sets.union(a, b)
