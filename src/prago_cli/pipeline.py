@@ -383,9 +383,11 @@ def _read_inputs(images_dir: Path, boxes_path: Path, cfg: RunConfig):
     images = list_images(Path(images_dir))
     boxes_by_index, warnings = load_boxes(Path(boxes_path), images, cfg.boxes)
     cameras, cam_warnings = resolve_cameras(images, cfg.cameras)
-    if cfg.pairs.method == "file" and cfg.pairs.file:
+    if cfg.pairs.method == "file":
         from prago_cli.stages.pairs import read_pairs_file
 
+        if not cfg.pairs.file:
+            raise InputError("pairs method 'file' needs a pairs file (--pairs FILE or --set pairs.file=PATH)")
         read_pairs_file(Path(cfg.pairs.file), images)  # a bad pairs file fails now, before any features
     return images, boxes_by_index, cameras, warnings + cam_warnings
 
