@@ -193,3 +193,22 @@ def test_matches_in_box_pairs_on_a_scene(scene_data):
             & points_in_boxes(sf.features[j].keypoints[matches[:, 1]], boxes[j].xyxy[[b]])[:, 0]
         )
     np.testing.assert_array_equal(mask, in_pair)
+
+
+def test_max_weight_assignment_reaches_linear_sum_assignments_optimum():
+    """The assignment without scipy.optimize (not imported by prago run) has the same optimal total, one pair per row
+    and column, min(K1, K2) pairs, rows in order."""
+    from scipy.optimize import linear_sum_assignment
+
+    from prago_cli.stages.box_association import max_weight_assignment
+
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        k1, k2 = rng.integers(1, 30, 2)
+        support = rng.poisson(rng.uniform(0.1, 3), (k1, k2)) * (rng.random((k1, k2)) < 0.3)
+        score = support / np.sqrt(np.maximum(support.sum(1, keepdims=True), 1) * np.maximum(support.sum(0, keepdims=True), 1))
+        r1, c1 = linear_sum_assignment(-score)
+        r2, c2 = max_weight_assignment(score)
+        assert abs(score[r1, c1].sum() - score[r2, c2].sum()) < 1e-9
+        assert len(r2) == min(k1, k2) and list(r2) == sorted(set(r2)) and len(set(c2)) == len(c2)
+    assert [len(a) for a in max_weight_assignment(np.zeros((0, 4)))] == [0, 0]

@@ -16,9 +16,25 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from prago_cli.types import BoxMatches, ImageBoxes
+
+
+def max_weight_assignment(score: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of an assignment of ``min(K1, K2)`` pairs with the largest total ``score`` (K1, K2).
+
+    ``scipy.sparse.csgraph.min_weight_full_bipartite_matching`` (LAPJVsp) on the costs ``max - score + 1``, all
+    positive, so every pair is an edge and a full matching exists: the same optimum as
+    ``scipy.optimize.linear_sum_assignment(-score)``, without importing scipy.optimize (0.19 s of every run's
+    start). Rows in increasing order."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import min_weight_full_bipartite_matching
+
+    if score.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    rows, cols = min_weight_full_bipartite_matching(csr_matrix(float(score.max()) - score + 1.0))
+    order = np.argsort(rows, kind="stable")
+    return np.asarray(rows[order], dtype=np.int64), np.asarray(cols[order], dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -88,7 +104,7 @@ def associate_boxes(
         if chosen:  # declared instances are fixed; assign the rest
             score[list(chosen.keys()), :] = 0.0
             score[:, list(chosen.values())] = 0.0
-        rows, cols = linear_sum_assignment(-score)
+        rows, cols = max_weight_assignment(score)
         fixed1, fixed2 = set(chosen), set(chosen.values())
         for a, b in zip(rows, cols):
             if a in fixed1 or b in fixed2:  # a declared pair is never reassigned
