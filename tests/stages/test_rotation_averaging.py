@@ -189,3 +189,26 @@ def test_the_averaging_network_starts_in_its_training_gauge(rng):
     for start in (run, train):
         assert np.abs(start[ref] - np.eye(3)).max() < 1e-9
     assert align_rotations(run, train).max() < 1e-3
+
+
+def test_large_graphs_score_only_the_finalists():
+    """From ``finalists_min_cameras`` cameras, a caller's score judges at most ``finalists`` solutions (the best by
+    consensus); below it, every distinct solution."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from bench_averaging_scale import synthetic_graph
+
+    from prago_cli.stages.rotation_averaging import RotationAveragingConfig, average_rotations
+
+    n = 40
+    _, _, edges, R_rel, _, w = synthetic_graph(n, 6, 0.3, 1)  # many outliers: the starts end apart
+    for min_cams, most in ((n, 2), (n + 1, None)):
+        calls = []
+        cfg = RotationAveragingConfig(method="irls", finalists_min_cameras=min_cams, finalists=2)
+        average_rotations(n, edges, R_rel, w, cfg, score=lambda R: calls.append(1) or float(len(calls)))
+        if most is not None:
+            assert 1 <= len(calls) <= most
+        else:
+            assert len(calls) > 2  # every distinct solution scored

@@ -60,6 +60,10 @@ class RotationAveragingConfig:
     tol_rad: float = 1e-7  # stop when the largest update is below this
     num_hypotheses: int = 32  # spanning trees tried as starts (1: the maximum spanning tree only)
     edges: RotationEdges = RotationEdges.CANDIDATES  # "candidates": every verified pair of the component | "graph": view-graph edges only
+    # graphs of this many cameras or more (above the 5-30 images of every recorded result) give a caller's score only
+    # the ``finalists`` best of their distinct solutions by consensus: the score costs seconds each on large graphs
+    finalists_min_cameras: int = 31
+    finalists: int = 4
 
 
 # Graphs of at least this many cameras solve their normal equations as sparse matrices (SuperLU); smaller ones
@@ -346,21 +350,16 @@ def average_rotations(
             progress(k + 1, len(trees))
     if len(solutions) == 1:
         return solutions[0]
-    if score is not None and n >= FINALISTS_MIN_CAMERAS and len(solutions) > LARGE_GRAPH_FINALISTS:
+    if score is not None and n >= cfg.finalists_min_cameras and len(solutions) > cfg.finalists:
         # a large graph's starts end in many distinct solutions, and ``score`` (every pair's matches) costs
         # seconds each: the best by the edges' consensus (milliseconds) go on to it
         cons = np.array([consensus_score(R, edges, rel, w) for R in solutions])
-        keep = np.sort(np.argsort(-cons, kind="stable")[:LARGE_GRAPH_FINALISTS])
+        keep = np.sort(np.argsort(-cons, kind="stable")[: max(1, cfg.finalists)])
         solutions = [solutions[k] for k in keep]
     scorer = score if score is not None else (lambda R: consensus_score(R, edges, rel, w))
     scores = [scorer(R) for R in solutions]
     return solutions[int(np.argmax(scores))]
 
-
-# On graphs of FINALISTS_MIN_CAMERAS cameras or more (above the 5-30 images every recorded result has), the
-# solutions a caller's ``score`` judges: the best LARGE_GRAPH_FINALISTS by consensus
-FINALISTS_MIN_CAMERAS = 31
-LARGE_GRAPH_FINALISTS = 4
 
 
 def _same_solution(A: np.ndarray, B: np.ndarray, tol_deg: float = 0.5) -> bool:
