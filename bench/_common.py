@@ -83,6 +83,25 @@ class RssSampler:
         self.label = label
 
 
+def colmap_features(db: Path, images: Path, model: str, params: str, num_threads: int | None = None) -> None:
+    """pycolmap's SIFT of every image in ``images`` into a fresh database ``db``: one camera with the given intrinsics
+    (COLMAP model name, parameters as a string), on the CPU, ``num_threads`` (None: pycolmap's default, all)."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 2
+    db.parent.mkdir(parents=True, exist_ok=True)
+    if db.exists():
+        db.unlink()
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = model
+    reader.camera_params = params
+    ext = pycolmap.FeatureExtractionOptions()
+    if num_threads is not None:
+        ext.num_threads = num_threads
+    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              extraction_options=ext, device=pycolmap.Device.cpu)
+
+
 def run_worker(args: list[str], timeout: float = 900.0) -> dict:
     """Run ``bench/_worker.py`` in a fresh process (so peak memory is per run) and return its JSON."""
     t0 = time.perf_counter()

@@ -11,6 +11,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import colmap_features  # noqa: E402
+
 
 def main(argv: list[str]) -> int:
     import pycolmap
@@ -18,15 +21,9 @@ def main(argv: list[str]) -> int:
     images, work, model, params = Path(argv[0]), Path(argv[1]), argv[2], argv[3]
     rest = argv[4:]
     pairs = Path(rest[rest.index("--pairs") + 1]) if "--pairs" in rest else None
-    pycolmap.logging.minloglevel = 2
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
-    if db.exists():
-        db.unlink()
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = model
-    reader.camera_params = params
-    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader, device=pycolmap.Device.cpu)
+    colmap_features(db, images, model, params)
     if pairs is None:
         pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
     else:

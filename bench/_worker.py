@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RssSampler  # noqa: E402
+from _common import RssSampler, colmap_features  # noqa: E402
 
 
 def glomap_main(argv: list[str]) -> dict:
@@ -20,21 +20,12 @@ def glomap_main(argv: list[str]) -> dict:
 
     images, work, model, params = Path(argv[0]), Path(argv[1]), argv[2], argv[3]
     no_ba = "--no-ba" in argv[4:]
-    pycolmap.logging.minloglevel = 2
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
-    if db.exists():
-        db.unlink()
     t0 = time.perf_counter()
     with RssSampler() as rss:
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = model
-        reader.camera_params = params
         rss.set_label("features")
-        ext = pycolmap.FeatureExtractionOptions()
-        ext.num_threads = 1
-        pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                  extraction_options=ext, device=pycolmap.Device.cpu)
+        colmap_features(db, images, model, params, num_threads=1)
         rss.set_label("matching")
         pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
         rss.set_label("global_mapping")

@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-from _common import ROOT, SHARED_DATA, gt_intrinsics, link_subset  # noqa: E402
+from _common import ROOT, SHARED_DATA, colmap_features, gt_intrinsics, link_subset  # noqa: E402
 
 
 def gt_poses(gt: Path) -> dict:
@@ -84,13 +84,7 @@ def database_distances(db_path: Path, poses: dict) -> tuple[list[float], int]:
 def colmap_database(images: Path, db: Path, model: str, params: str) -> None:
     import pycolmap
 
-    pycolmap.logging.minloglevel = 2
-    if db.exists():
-        db.unlink()
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = model
-    reader.camera_params = params
-    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader, device=pycolmap.Device.cpu)
+    colmap_features(db, images, model, params)
     pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
 
 
