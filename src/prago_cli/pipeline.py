@@ -25,10 +25,10 @@ from prago_cli.io.boxes import load_boxes
 from prago_cli.io.cameras import resolve_cameras
 from prago_cli.io.images import check_image_file, list_images
 from prago_cli.networks.guard import check_refined, choose_rotations, consult_decision, resolve_networks, skip_networks
-from prago_cli.stages.pairs import select_pairs
 from prago_cli.stages.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
 from prago_cli.stages.confidence import (CONFIDENCE_WARN_BELOW, SUPPORT_COLUMNS, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params,
                                         predict)
+from prago_cli.stages.pairs import select_pairs
 from prago_cli.stages.rotation_averaging import average_rotations, matches_explained_score
 from prago_cli.stages.translation_averaging import position_cameras, weakly_constrained
 from prago_cli.stages.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses

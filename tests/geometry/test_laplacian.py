@@ -60,3 +60,22 @@ def test_sparse_averaging_equals_the_dense_one(monkeypatch):
     assert np.abs(R_sparse - R_dense).max() < 1e-9
     for a, b in zip(c_sparse, c_dense):
         assert np.abs(a - b).max() < 1e-6
+
+
+def test_block_laplacian_equals_the_dense_sum():
+    from prago_cli.geometry.laplacian import block_laplacian
+
+    rng = np.random.default_rng(1)
+    n = 7
+    edges = np.array([(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (0, 6), (1, 4)])
+    G = rng.normal(size=(len(edges), 3, 3))
+    B = np.einsum("eki,ekj->eij", G, G)
+    dense = np.zeros((3 * n, 3 * n))
+    for (a, b), blk in zip(edges, B):
+        for p, q, sgn in ((a, a, 1), (b, b, 1), (a, b, -1), (b, a, -1)):
+            dense[3 * p:3 * p + 3, 3 * q:3 * q + 3] += sgn * blk
+    np.testing.assert_allclose(block_laplacian(n, edges, B).toarray(), dense, atol=1e-12)
+    # x^T L x = sum_e |G_e (x_i - x_j)|^2
+    x = rng.normal(size=(n, 3))
+    D = x[edges[:, 0]] - x[edges[:, 1]]
+    assert np.isclose(x.ravel() @ block_laplacian(n, edges, B) @ x.ravel(), np.sum(np.einsum("eij,ej->ei", G, D) ** 2))

@@ -94,7 +94,9 @@ def run_cmd(images: Path, boxes: Path, output: Path, database, output_format, co
             # overlaps them (by default the run loads them only if its view graph needs them)
             loader = _start_loading(options["refine"], options["rotation_averaging"], options["weights_dir"])
         cfg = _run_config(click.get_current_context(), options, config_path, overrides)
-        if loader is None and _loads_early(cfg):
+        from prago_cli.networks.worker import loads_early  # light: imports nothing heavy
+
+        if loader is None and loads_early(cfg):
             loader = _start_loading(cfg.networks.refine, cfg.rotation.method, cfg.networks.weights_dir)
         silence_colmap(verbose)
         handle_signals()  # again: importing pycolmap installed glog's SIGTERM handler, which aborts with a stack trace
@@ -126,12 +128,6 @@ def _check_outputs(output: Path, database: Path | None, plot: Path | None, overw
     if plot is not None:
         check_output_file(plot, True, "plot")  # a picture is redrawn in place
     return [f"removed {p}, left by a run that was killed" for p in remove_stale_temporaries(output)]
-
-
-def _loads_early(cfg) -> bool:
-    from prago_cli.networks.worker import loads_early
-
-    return loads_early(cfg)
 
 
 def _start_loading(refine, rotation_averaging, weights_dir):
@@ -190,8 +186,9 @@ def _run_config(ctx: click.Context, options: dict[str, Any], config_path: Path |
 def _pairs_option(value: str | None) -> tuple[str | None, str | None]:
     """``--pairs``: a method name, or the path of a pairs file (which must exist) -> (method, file)."""
     from prago_cli.errors import InputError
+    from prago_cli.stages.pairs import PairsMethod
 
-    if value is None or value in ("auto", "exhaustive", "retrieval", "sequential"):
+    if value is None or (value in {m.value for m in PairsMethod} and value != PairsMethod.FILE):
         return value, None
     path = Path(value)
     if not path.is_file():

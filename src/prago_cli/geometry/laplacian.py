@@ -5,6 +5,8 @@ updates) have normal equations ``L x = b`` with ``L`` the weighted Laplacian of 
 for the gauge. The pattern never changes between iterations, only the weights: :class:`SparseLaplacian` maps edge
 weights into a ready CSC matrix with one ``bincount`` and factorises it with SuperLU, with no per-iteration
 sparse construction (which costs more than the factorisation on graphs of a few hundred cameras).
+:func:`block_laplacian` builds the 3n x 3n form with a 3 x 3 block per edge (BATA's Levenberg-Marquardt steps, the
+LUD start).
 """
 
 from __future__ import annotations
@@ -64,3 +66,20 @@ class SparseLaplacian:
         x = np.zeros((self.n,) + rhs.shape[1:])
         x[keep] = splu(self.matrix(weights, ridge)).solve(np.ascontiguousarray(rhs[keep]))
         return x
+
+
+def block_laplacian(n: int, edges: np.ndarray, blocks: np.ndarray):
+    """(3n, 3n) CSC matrix ``sum_e [[B_e, -B_e], [-B_e, B_e]]`` on the rows and columns of cameras ``(i, j)``: the
+    normal equations of residuals ``G_e (c_i - c_j)`` with ``B_e = G_e^T G_e`` (E, 3, 3). Built in time linear in
+    the edges."""
+    from scipy.sparse import coo_matrix
+
+    i, j = edges[:, 0], edges[:, 1]
+    a = np.arange(3)
+    rr, cc = np.meshgrid(a, a, indexing="ij")  # (3, 3): the block's row and column offsets
+    rows, cols, vals = [], [], []
+    for p, q, sign in ((i, i, 1.0), (j, j, 1.0), (i, j, -1.0), (j, i, -1.0)):
+        rows.append((3 * p[:, None, None] + rr[None]).ravel())
+        cols.append((3 * q[:, None, None] + cc[None]).ravel())
+        vals.append((sign * blocks).ravel())
+    return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * n, 3 * n)).tocsc()

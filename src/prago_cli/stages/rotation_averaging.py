@@ -361,7 +361,6 @@ def average_rotations(
     return solutions[int(np.argmax(scores))]
 
 
-
 def _same_solution(A: np.ndarray, B: np.ndarray, tol_deg: float = 0.5) -> bool:
     """True when two solutions agree up to the gauge (relative rotations within ``tol_deg``)."""
     G = np.swapaxes(A, -1, -2) @ B  # R_i^A^T R_i^B: equal for all i when B = A G
@@ -403,5 +402,3 @@ def matches_explained_score(
         return seen[key]
 
     return score
-
-

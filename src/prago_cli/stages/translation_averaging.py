@@ -22,6 +22,7 @@ from typing import Callable
 
 import numpy as np
 
+from prago_cli.geometry.laplacian import block_laplacian
 from prago_cli.types import CameraSpec, ImageFeatures, PairGeometry, StrChoice
 
 
@@ -69,23 +70,6 @@ def _incidence(n: int, edges: np.ndarray) -> np.ndarray:
     return A
 
 
-def _block_laplacian(n: int, edges: np.ndarray, blocks: np.ndarray):
-    """(3n, 3n) CSC matrix ``sum_e [[B_e, -B_e], [-B_e, B_e]]`` on the rows and columns of cameras ``(i, j)``: the
-    normal equations of residuals ``G_e (c_i - c_j)`` with ``B_e = G_e^T G_e`` (E, 3, 3). Built in time linear in
-    the edges."""
-    from scipy.sparse import coo_matrix
-
-    i, j = edges[:, 0], edges[:, 1]
-    a = np.arange(3)
-    rr, cc = np.meshgrid(a, a, indexing="ij")  # (3, 3): the block's row and column offsets
-    rows, cols, vals = [], [], []
-    for p, q, sign in ((i, i, 1.0), (j, j, 1.0), (i, j, -1.0), (j, i, -1.0)):
-        rows.append((3 * p[:, None, None] + rr[None]).ravel())
-        cols.append((3 * q[:, None, None] + cc[None]).ravel())
-        vals.append((sign * blocks).ravel())
-    return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * n, 3 * n)).tocsc()
-
-
 def _lud_init_sparse(n: int, edges: np.ndarray, v: np.ndarray, iters: int) -> np.ndarray:
     """:func:`_lud_init` for large graphs: the same minimiser with each scale eliminated in closed form.
 
@@ -107,7 +91,7 @@ def _lud_init_sparse(n: int, edges: np.ndarray, v: np.ndarray, iters: int) -> np
     x = np.zeros(3 * n)
     ei, ej = edges[:, 0], edges[:, 1]
     for _ in range(max(1, iters)):
-        H = _block_laplacian(n, edges, w[:, None, None] * proj) + 1e-12 * identity(3 * n, format="csc")
+        H = block_laplacian(n, edges, w[:, None, None] * proj) + 1e-12 * identity(3 * n, format="csc")
         K = bmat([[2 * H, C.T], [C, None]], format="csc")
         x = splu(K).solve(np.r_[np.zeros(3 * n), d])[: 3 * n]
         c = x.reshape(n, 3)
@@ -304,7 +288,7 @@ def _bata_lm(n: int, edges: np.ndarray, v: np.ndarray, w_edge: np.ndarray, c: np
         g = np.zeros((n, 3))
         np.add.at(g, ei, (w * d)[:, None] * res)
         np.add.at(g, ej, -(w * d)[:, None] * res)
-        H = _block_laplacian(n, edges, blocks)[keep][:, keep]
+        H = block_laplacian(n, edges, blocks)[keep][:, keep]
         diag = H.diagonal()
         floor = BATA_RIDGE * max(float(diag.mean()), 1e-12)
         rhs = -g.reshape(-1)[keep]
