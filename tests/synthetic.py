@@ -165,6 +165,15 @@ class SyntheticFeatures:
             out.append((a, b))
         return np.array(out, dtype=np.int64).reshape(-1, 2)
 
+    def unrelated_matches(self, i: int, j: int, n: int, seed: int) -> np.ndarray:
+        """``n`` of the pair's true matches with their second keypoints shuffled: the boxes still match (the
+        keypoints stay in their objects), the geometry is gone, as between two unrelated views."""
+        r = np.random.default_rng(seed)
+        m = self.gt_matches(i, j)
+        m = m[r.choice(len(m), n, replace=False)].copy()
+        m[:, 1] = r.permutation(m[:, 1])
+        return m
+
     def is_true_match(self, i: int, j: int, m: np.ndarray) -> np.ndarray:
         """(M,) True where both keypoints are exact (non-outlier) observations of one 3D point."""
         m = np.asarray(m, dtype=np.int64).reshape(-1, 2)

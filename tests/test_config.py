@@ -62,6 +62,9 @@ def test_overrides_parse_text_by_field_type_in_order():
     ("two_view.nope=1", "unknown two_view option 'nope'"), ("x.y=1", "unknown config section 'x'"),
     ("seed.x=1", "seed has no options"), ("two_view=1", "unknown two_view option ''"), ("=1", "expected STAGE.KEY=VALUE"),
     ("two_view.min_inliers=1.5", "not an integer"), ("two_view.threshold_px=inf", "not a finite number"),
+    # a stage config's own check is a usage error too, not an internal one
+    ("two_view.probe_confidence=1.5", "two_view.probe_confidence: need 0 <= probe_confidence < 1"),
+    ("features.affine_tilts=0", "features.affine_tilts: need max_num_features"),
 ])
 def test_bad_overrides_are_one_line_usage_errors(item, words):
     with pytest.raises(ConfigError, match=words) as err:

@@ -16,8 +16,8 @@ import pytest
 from prago_cli.config import RunConfig
 from prago_cli.evaluation import umeyama_sim3
 from prago_cli.stages.features import match_all_pairs
-from prago_cli.pipeline import _Timer, reconstruct_component
-from prago_cli.stages.two_view import estimate_pair, normalise_keypoints
+from prago_cli.pipeline import _settle_probed_pairs, _Timer, reconstruct_component
+from prago_cli.stages.two_view import TwoViewConfig, estimate_all_pairs, estimate_pair, normalise_keypoints
 from prago_cli.stages.view_graph import ViewGraph, build_view_graph
 from prago_cli.types import Evidence
 from synthetic import align_rotations, direction_error_deg, make_boxes, make_features, make_scene, rotation_error_deg
@@ -193,3 +193,27 @@ def test_parts_held_by_attach_pairs_are_placed_by_the_averaging_network(inputs):
     assert np.max(rot) < 5.0  # the network's arrangement of two good halves is a good one
     guarded, _, _ = _run(inputs, cfg.replace(networks={"arrange_parts": False}), attach=cut, nets=nets)
     assert guarded.stats["rotation_network"]["rule"] == "matches"
+
+
+def test_probed_pairs_between_parts_get_the_full_run():
+    """Strong pairs hold {0, 1, 2} and {3, 4} together; the unrelated pairs (0, 2) inside a part and (2, 3)
+    between the parts are probed; only (2, 3), which the weak tiers could use, gets the full USAC run."""
+    rng = np.random.default_rng(101)
+    scene = make_scene(rng, n_cams=6, n_points=600)
+    sf = make_features(scene, rng, noise_px=0.5, n_distractors=40)
+    boxes, _ = make_boxes(scene, rng, instances=True)
+    matches = {p: sf.gt_matches(*p) for p in [(0, 1), (1, 2), (3, 4)]}
+    matches[(0, 2)] = sf.unrelated_matches(0, 2, 40, seed=5)
+    matches[(2, 3)] = sf.unrelated_matches(2, 3, 40, seed=6)
+    cfg = RunConfig()
+    active = [0, 1, 2, 3, 4]
+    pairs = estimate_all_pairs(scene.cameras, sf.features, matches, boxes, cfg.two_view, cfg.box_association, seed=cfg.seed)
+    assert pairs[(0, 2)].probe_only and pairs[(2, 3)].probe_only
+    settled = _settle_probed_pairs(scene.cameras, sf.features, matches, boxes, pairs, active, cfg, None)
+    assert list(settled) == list(pairs)
+    assert settled[(0, 2)] is pairs[(0, 2)] and settled[(0, 1)] is pairs[(0, 1)]
+    full = estimate_all_pairs(scene.cameras, sf.features, {(2, 3): matches[(2, 3)]}, boxes,
+                              TwoViewConfig(probe_confidence=0.0), cfg.box_association, seed=cfg.seed)[(2, 3)]
+    assert not settled[(2, 3)].probe_only
+    assert settled[(2, 3)].num_inliers == full.num_inliers
+    np.testing.assert_array_equal(settled[(2, 3)].inlier_matches, full.inlier_matches)

@@ -90,7 +90,11 @@ def _replace_stage(section: str, current: Any, values: dict[str, Any]):
     unknown = sorted(set(values) - set(hints))
     if unknown:
         raise ConfigError(f"unknown {section} option {unknown[0]!r} (known: {', '.join(sorted(hints))})")
-    return dataclasses.replace(current, **{k: coerce(hints[k], v, f"{section}.{k}") for k, v in values.items()})
+    coerced = {k: coerce(hints[k], v, f"{section}.{k}") for k, v in values.items()}
+    try:
+        return dataclasses.replace(current, **coerced)
+    except ValueError as err:  # a stage config's own check (its __post_init__): a bad value, not a crash
+        raise ConfigError(f"{section}.{', '.join(sorted(coerced))}: {err}") from None
 
 
 def coerce(hint: Any, value: Any, name: str, from_text: bool = False) -> Any:

@@ -430,6 +430,7 @@ def _two_view_evidence(images, cameras, boxes, active, cfg: RunConfig, timer: _T
         matches = match_all_pairs(features, cfg.matching, pairs=pair_list, progress=progress)
     with timer.stage("two_view"):
         pairs = estimate_all_pairs(cameras, features, matches, boxes, cfg.two_view, cfg.box_association, cfg.num_threads, cfg.seed, progress)
+        pairs = _settle_probed_pairs(cameras, features, matches, boxes, pairs, active, cfg, progress)
     affine_pass = None
     if cfg.features.method == "auto":
         features, matches, pairs, affine_pass = _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg, timer, progress)
@@ -495,6 +496,23 @@ def _final_counts(counts: dict, models: list[ModelResult], timer: _Timer, preloa
                              "networks_worker": preload.peak_rss_mb() if hasattr(preload, "peak_rss_mb") else None}
 
 
+def _settle_probed_pairs(cameras, features, matches, boxes, pairs, active, cfg: RunConfig, progress) -> dict:
+    """The full USAC run for the pairs whose two-view estimate is only the probe's (``PairGeometry.probe_only``,
+    see ``TwoViewConfig.probe_confidence``) and that lie between the parts that the strong pairs hold together
+    (:func:`~prago_cli.stages.view_graph.pairs_between_parts`, as the affine pass splits them). Those are the
+    pairs that the view graph's weak and attach tiers and the affine pass can use; with their full runs these
+    decide as they would without the probe. A probed pair inside a part is left as it is: no tier adds it, and
+    the rotation averaging's candidate edges miss it where the full run would find ``min_inliers`` or more
+    inliers after the probe found under ``probe_min_inliers`` (one pair of the 1,132 in four dev graphs)."""
+    todo = [p for p in pairs_between_parts(len(cameras), pairs, cfg.view_graph, active=active,
+                                           bridge_min_inliers=cfg.features.affine_bridge_min_inliers) if pairs[p].probe_only]
+    if not todo:
+        return pairs
+    full = dataclasses.replace(cfg.two_view, probe_confidence=0.0)
+    settled = estimate_all_pairs(cameras, features, {p: matches[p] for p in todo}, boxes, full, cfg.box_association, cfg.num_threads, cfg.seed, progress)
+    return {**pairs, **settled}
+
+
 def _better(new: PairGeometry, old: PairGeometry, strong_min_inliers: int) -> bool:
     """A pair's re-estimate replaces the first one when it is a candidate edge that the first is not, or has
     more inliers at the same status (a ``few_inliers`` pair can still attach cameras). A first estimate
@@ -526,7 +544,9 @@ def _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg: 
     with timer.stage("matching"):
         new_matches = match_upgraded_pairs(dict(zip(upgraded, ups)), todo, cfg.matching, progress)
     with timer.stage("two_view"):
-        new_pairs = estimate_all_pairs(cameras, features, new_matches, boxes, cfg.two_view, cfg.box_association, cfg.num_threads, cfg.seed, progress)
+        # the full USAC run for every re-matched pair (no probe): these are the pairs that decide how the parts join
+        full = dataclasses.replace(cfg.two_view, probe_confidence=0.0)
+        new_pairs = estimate_all_pairs(cameras, features, new_matches, boxes, full, cfg.box_association, cfg.num_threads, cfg.seed, progress)
     matches, pairs = dict(matches), dict(pairs)
     improved = 0
     for p in todo:

@@ -153,6 +153,7 @@ class PairGeometry:
     num_used: int = 0  # matches given to the solver (inside matched boxes, or all)
     num_inliers: int = 0  # inliers of the essential matrix that pass the cheirality check
     median_tri_angle_deg: float = 0.0  # median triangulation angle of the inliers
+    probe_only: bool = False  # the estimate is two_view's short probe's, not a full USAC run (see TwoViewConfig)
 
     @property
     def pair(self) -> tuple[int, int]:

@@ -14,6 +14,7 @@ from prago_cli.stages.two_view import (
     estimate_pair,
     normalise_keypoints,
     pair_seed,
+    probe_iterations,
     translation_given_rotation,
     triangulation_angles_deg,
 )
@@ -110,6 +111,41 @@ def test_estimate_all_pairs_equals_estimate_pair(noisy):
         ref = _estimate(scene, sf, boxes, i, j, matches[(i, j)], seed=5)
         np.testing.assert_array_equal(g.cam2_from_cam1.R, ref.cam2_from_cam1.R)
         np.testing.assert_array_equal(g.inlier_matches, ref.inlier_matches)
+
+
+def test_probe_iterations_hand_computed():
+    cfg = TwoViewConfig()  # min_inliers 15, probe_confidence 0.99, max_iters 10000
+    # 40 matches: an inlier ratio of 15/40, log(0.01) / log(1 - 0.375^5) = 618.7
+    assert probe_iterations(40, cfg) == 619
+    assert probe_iterations(15, cfg) == 50  # every match an inlier: the floor
+    assert probe_iterations(200, cfg) == 0  # the probe would need more than max_iters: the full run only
+    assert probe_iterations(40, TwoViewConfig(probe_confidence=0.0)) == 0
+    assert probe_iterations(40, TwoViewConfig(probe_confidence=0.999)) > 619
+
+
+def test_probe_leaves_supported_pairs_to_the_full_run(noisy):
+    scene, sf, boxes = noisy
+    matches = _corrupt(sf.gt_matches(0, 3), 0.5, len(sf.features[3]), np.random.default_rng(4))
+    probed = _estimate(scene, sf, boxes, 0, 3, matches, seed=2)
+    full = _estimate(scene, sf, boxes, 0, 3, matches, cfg=TwoViewConfig(probe_confidence=0.0), seed=2)
+    assert not probed.probe_only and not full.probe_only and probed.status == "ok"
+    np.testing.assert_array_equal(probed.cam2_from_cam1.R, full.cam2_from_cam1.R)
+    np.testing.assert_array_equal(probed.inlier_matches, full.inlier_matches)
+
+
+def test_probe_answers_for_unrelated_views(noisy):
+    scene, sf, boxes = noisy
+    matches = sf.unrelated_matches(0, 1, 40, seed=3)
+    cfg = TwoViewConfig()
+    g = _estimate(scene, sf, boxes, 0, 1, matches, cfg=cfg, seed=2)
+    assert len(g.box_matches) >= 3  # it reaches the solver
+    assert g.probe_only and g.status in ("few_inliers", "ransac_failed") and g.num_inliers < cfg.probe_min_inliers
+    # the answer is USAC's with the probe's budget and the pair's own seed
+    short = _estimate(scene, sf, boxes, 0, 1, matches, cfg=TwoViewConfig(max_iters=probe_iterations(40, cfg), probe_confidence=0.0), seed=2)
+    assert not short.probe_only and short.num_inliers == g.num_inliers
+    np.testing.assert_array_equal(short.inlier_matches, g.inlier_matches)
+    off = _estimate(scene, sf, boxes, 0, 1, matches, cfg=TwoViewConfig(probe_confidence=0.0), seed=2)
+    assert not off.probe_only and off.status in ("few_inliers", "ransac_failed")
 
 
 def test_pair_seed_depends_on_the_pair():

@@ -12,8 +12,9 @@ Entry points: :func:`estimate_pair` (one pair) and :func:`estimate_all_pairs`.
 
 from __future__ import annotations
 
+import math
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import cv2
@@ -60,12 +61,25 @@ class TwoViewConfig:
     threshold_px: float = 1.0  # inlier threshold in pixels (converted with each pair's mean focal length)
     confidence: float = 0.9999
     max_iters: int = 10000
+    # The probe: a pair first gets the iterations that would find ``min_inliers`` true inliers among its matches
+    # with probability ``probe_confidence`` (:func:`probe_iterations`, the same seed). A pair whose probe finds
+    # fewer than ``probe_min_inliers`` keeps the probe's answer (``PairGeometry.probe_only``; it stays below
+    # ``min_inliers``); every other pair gets the full ``max_iters`` run, whose answer is the unprobed one. Pairs of
+    # unrelated views, whose few chance matches never let USAC stop early, were 155 of the 384 estimated pairs of
+    # bench_speed's 30 images and 94 % of its two-view time. :func:`prago_cli.pipeline._settle_probed_pairs` gives
+    # the full run to the probed pairs that the view graph's weak tiers could use. 0 turns the probe off.
+    probe_confidence: float = 0.99
+    probe_min_inliers: int = 10
     min_matches: int = 15  # pairs with fewer putative matches are not estimated
     min_inliers: int = 15  # an estimated pair needs this many cheirality inliers to become an edge
     # "all": every putative match (the default: on the TUM subsets, 4 RANSAC seeds, the median per-subset
     # error 0.63-0.79 deg against 0.80-1.14 and as many or more subsets under 5 deg; fountain 0.044 against
     # 0.034) | "in_boxes": matches inside matched boxes only (the paper's input)
     keypoints: KeypointSelection = KeypointSelection.ALL
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.probe_confidence < 1.0:
+            raise ValueError("need 0 <= probe_confidence < 1 (0: no probe)")
 
 
 def normalise_keypoints(camera: CameraSpec, keypoints: np.ndarray) -> np.ndarray:
@@ -132,6 +146,22 @@ def solve_essential(
     return Rigid3(np.asarray(R, dtype=np.float64), t / np.linalg.norm(t)), np.asarray(Ek, dtype=np.float64), pose_mask.ravel() > 0
 
 
+PROBE_MIN_ITERATIONS = 50
+
+
+def probe_iterations(num_matches: int, cfg: TwoViewConfig) -> int:
+    """The probe's budget for a pair of ``num_matches`` matches: the iterations after which a pair with exactly
+    ``cfg.min_inliers`` true inliers has had an all-inlier 5-point sample with probability ``cfg.probe_confidence``
+    (at least :data:`PROBE_MIN_ITERATIONS`); 0 (no probe) when that is not below ``cfg.max_iters`` or the probe is off."""
+    if cfg.probe_confidence <= 0 or num_matches <= 0:
+        return 0
+    ratio = min(1.0, cfg.min_inliers / num_matches)
+    miss = 1.0 - ratio**5
+    need = 1 if miss <= 0 else math.ceil(math.log(1.0 - cfg.probe_confidence) / math.log(miss))
+    need = max(need, PROBE_MIN_ITERATIONS)
+    return need if need < cfg.max_iters else 0
+
+
 def triangulation_angles_deg(cam2_from_cam1: Rigid3, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """Angle between the two viewing rays of each correspondence (midpoint triangulation), degrees."""
     if len(x1) == 0:
@@ -188,7 +218,13 @@ def estimate_pair(
     x1 = normalise_keypoints(cam_i, feat_i.keypoints[used[:, 0]])
     x2 = normalise_keypoints(cam_j, feat_j.keypoints[used[:, 1]])
     focal = 0.5 * (cam_i.mean_focal + cam_j.mean_focal)
-    sol = solve_essential(x1, x2, focal, cfg, pair_seed(seed, i, j))
+    sol = None
+    probe = probe_iterations(len(used), cfg)
+    if probe:  # the probe (TwoViewConfig): the same seed, fewer iterations
+        sol = solve_essential(x1, x2, focal, replace(cfg, max_iters=probe), pair_seed(seed, i, j))
+        geom.probe_only = sol is None or int(sol[2].sum()) < cfg.probe_min_inliers
+    if not geom.probe_only:
+        sol = solve_essential(x1, x2, focal, cfg, pair_seed(seed, i, j))
     if sol is None:
         geom.status = "ransac_failed"
         return geom
