@@ -139,9 +139,20 @@ def test_extracted_descriptors_are_unit_root_sift(textured_pair):
 # ----------------------------------------------------------------------------------- matching
 
 
+@pytest.fixture(params=[None, 7], ids=["one-block", "blocks-of-7"])
+def match_blocks(request, monkeypatch):
+    """match_descriptors' block size: the default (one block at these sizes), and 7 rows, whose block edges
+    split the descriptor groups of grouped matching."""
+    import prago_cli.stages.features as features_module
+
+    if request.param is not None:
+        monkeypatch.setattr(features_module, "MATCH_BLOCK_ROWS", request.param)
+    return request.param
+
+
 @pytest.mark.parametrize("ratio", [0.6, 0.8, 0.95])
 @pytest.mark.parametrize("mutual", [True, False])
-def test_match_descriptors_equals_brute_force(rng, ratio, mutual):
+def test_match_descriptors_equals_brute_force(rng, ratio, mutual, match_blocks):
     base = random_unit(rng, 60)
     sel = rng.permutation(60)[:40]
     noise = rng.uniform(0.02, 0.6, size=(40, 1))  # from clear matches to ambiguous ones
@@ -389,7 +400,7 @@ def test_merge_views_rule():
     np.testing.assert_array_equal(eowner, [1, 2, 4])
 
 
-def test_grouped_matching_compares_keypoints_by_their_best_descriptors(rng):
+def test_grouped_matching_compares_keypoints_by_their_best_descriptors(rng, match_blocks):
     from prago_cli.stages.features import keypoint_groups
     from prago_cli.types import ImageFeatures
 
