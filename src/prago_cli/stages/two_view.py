@@ -267,6 +267,15 @@ def estimate_all_pairs(
     return out
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of (..., 3) arrays (broadcast): the same products and differences, so the same values to
+    the last bit, without ``np.cross``'s axis handling, which cost most of the rotation hypotheses' scoring
+    (4.5 of 9.4 s of :func:`translation_given_rotation` on 30 fox images)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def translation_given_rotation(
     x1: np.ndarray, x2: np.ndarray, R: np.ndarray, focal: float, threshold_px: float = 2.0, num_samples: int = 64, seed: int = 0
 ) -> tuple[np.ndarray | None, np.ndarray]:
@@ -288,20 +297,29 @@ def translation_given_rotation(
         return None, mask
     h1 = np.c_[x1, np.ones(N)] @ R.T
     h2 = np.c_[x2, np.ones(N)]
-    normals = np.cross(h1, h2)  # t . n_k = 0 for an exact correspondence
+    normals = cross3(h1, h2)  # t . n_k = 0 for an exact correspondence
     rng = np.random.default_rng(seed)
     a = rng.integers(0, N, num_samples)
     b = rng.integers(0, N, num_samples)
-    cand = np.cross(normals[a], normals[b])
+    cand = cross3(normals[a], normals[b])
     nrm = np.linalg.norm(cand, axis=1)
     cand = cand[nrm > 1e-12] / nrm[nrm > 1e-12, None]
     if len(cand) == 0:
         return None, mask
     # Sampson distances of every correspondence under every candidate, (K, N)
     num = (cand @ normals.T) ** 2
-    Ex1 = np.cross(cand[:, None, :], h1[None, :, :])  # [t]x R x1
-    Etx2 = np.cross(h2[None, :, :], cand[:, None, :]) @ R  # R^T (x2 x t)
-    den = Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2
+    # (K, N) products of (K, 1) columns and contiguous (N,) rows
+    c0, c1, c2 = cand[:, 0:1], cand[:, 1:2], cand[:, 2:3]
+    p0, p1, p2 = np.ascontiguousarray(h1.T)  # R x1
+    Ex1_0 = c1 * p2 - c2 * p1  # the first two rows of [t]x R x1
+    Ex1_1 = c2 * p0 - c0 * p2
+    # the first two rows of R^T (x2 x t) = (R^T x2) x (R^T t)
+    k = cand @ R  # rows: R^T t (K, 3)
+    k0, k1, k2 = k[:, 0:1], k[:, 1:2], k[:, 2:3]
+    g0, g1, g2 = np.ascontiguousarray((h2 @ R).T)  # R^T x2
+    Etx2_0 = g1 * k2 - g2 * k1
+    Etx2_1 = g2 * k0 - g0 * k2
+    den = Ex1_0**2 + Ex1_1**2 + Etx2_0**2 + Etx2_1**2
     err = np.sqrt(num / np.maximum(den, 1e-300)) * focal
     counts = (err < threshold_px).sum(1)
     k = int(np.argmax(counts))
