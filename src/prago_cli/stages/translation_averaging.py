@@ -345,7 +345,10 @@ class PointPositioningConfig:
     robust_threshold: float = 0.1  # Huber threshold on the chordal bearing residual (about 5.7 degrees)
     camera_edge_weight: float = 1.0  # weight of a camera-camera direction relative to one observation
     max_iters: int = 100  # Levenberg-Marquardt iterations (upper bound)
-    tol: float = 1e-10  # relative cost decrease at convergence
+    # relative cost decrease at convergence (Ceres's default function tolerance). 1e-10 took 70 steps on bench_speed's 30
+    # images (1.53 s) and ran to max_iters on 30 fox images (4.05 s); 1e-6 takes 0.50 s and 1.17 s, the centres
+    # within 1.3e-5 and 7e-4 of the scene's mean camera distance
+    tol: float = 1e-6
 
 
 def _bearing_terms(delta: np.ndarray, v: np.ndarray, thr: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
