@@ -19,7 +19,8 @@ Cases:
 - ``tum`` / ``fountain``: the 20 seeded 8-image subsets of ``../shared/data/<set>/subsets.json`` (``--limit``);
   one pair of processes per subset (``--repeat`` is per subset), the medians over the subsets.
 - ``dino:N``: N images of ``../shared/data/real_train/dino`` (363 views on a hemisphere, 640 x 480), evenly spaced
-  in name order; boxes from ``prago detect`` (made once for all 363 images, cached in ``.bench_cache``). GLOMAP runs
+  in name order; boxes from ``prago detect`` (made once for all 363 images, cached in ``.bench_cache``). Any other
+  ``real_train`` scene the same way (``fox:30``, ``dtu_scan65:30``), its boxes detected on the N images. GLOMAP runs
   up to ``--glomap-max-images`` images (exhaustive matching); above that only prago is timed and the table says so.
   ``--exhaustive-at N``: prago with ``--pairs exhaustive`` on dino:N too (one run), against its default pairs.
 
@@ -91,19 +92,22 @@ def accuracy(gt: Path, out: Path, names: list[str]) -> dict:
             "rot_median_deg": ev["rot_median_deg"]}
 
 
-def dino_case(n: int, work: Path) -> tuple[Path, Path, Path, list[str]]:
-    scene = SHARED_DATA / "real_train" / "dino"
+def scene_case(name: str, n: int, work: Path) -> tuple[Path, Path, Path, list[str]]:
+    """N images of ``real_train/<name>``, evenly spaced in name order, and their boxes from ``prago detect``: for
+    dino, made once for all its images (``dino_boxes.json``); for the other scenes, for the N images (cached)."""
+    scene = SHARED_DATA / "real_train" / name
     if not scene.is_dir():
         raise FileNotFoundError(scene)
-    boxes = work / "dino_boxes.json"
-    if not boxes.exists():
-        print(f"bench: prago detect on {scene / 'images'} (once, cached in {boxes})", file=sys.stderr, flush=True)
-        subprocess.run([sys.executable, "-m", "prago_cli", "detect", str(scene / "images"), "-o", str(boxes), "-q"], check=True)
     names = sorted(p.name for p in (scene / "images").iterdir())
     if n < len(names):
         step = len(names) / n
         names = [names[int(k * step)] for k in range(n)]
-    images = link_subset(scene / "images", names, work / f"dino_{n}" / "images")
+    images = link_subset(scene / "images", names, work / f"{name}_{n}" / "images")
+    source = scene / "images" if name == "dino" else images
+    boxes = work / ("dino_boxes.json" if name == "dino" else f"{name}_{n}_boxes.json")
+    if not boxes.exists():
+        print(f"bench: prago detect on {source} (once, cached in {boxes})", file=sys.stderr, flush=True)
+        subprocess.run([sys.executable, "-m", "prago_cli", "detect", str(source), "-o", str(boxes), "-q"], check=True)
     return images, boxes, scene, names
 
 
@@ -238,10 +242,10 @@ def main() -> None:
                 images = link_subset(dataset / "images", names, work / gid / "images")
                 rows.append(measure_case(f"{case} {gid}", images, dataset / "boxes.json", dataset / "gt", names, model, params_s,
                                          work / gid, args.repeat, extra, True))
-        elif case.startswith("dino:"):
-            n = int(case.split(":")[1])
+        elif ":" in case:
+            name, n = case.split(":")[0], int(case.split(":")[1])
             try:
-                images, boxes, scene, names = dino_case(n, args.workdir)
+                images, boxes, scene, names = scene_case(name, n, args.workdir)
             except FileNotFoundError as err:
                 print(f"bench: {err} is absent (../shared/data is not part of this repository); case {case} skipped", file=sys.stderr)
                 continue
@@ -255,7 +259,7 @@ def main() -> None:
                 raw[f"{case} exhaustive"] = [{"prago": [rx], "glomap": []}]
                 later.append(summarise(f"{case}, prago --pairs exhaustive", [{"prago": [rx], "glomap": []}]))
         else:
-            raise SystemExit(f"bench: unknown case {case!r} (example, tum, fountain, dino:N)")
+            raise SystemExit(f"bench: unknown case {case!r} (example, tum, fountain, SCENE:N)")
         raw[case] = rows
         summaries.append(summarise(case, rows))
         summaries += later

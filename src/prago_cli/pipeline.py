@@ -503,7 +503,8 @@ def _settle_probed_pairs(cameras, features, matches, boxes, pairs, active, cfg: 
     pairs that the view graph's weak and attach tiers and the affine pass can use; with their full runs these
     decide as they would without the probe. A probed pair inside a part is left as it is: no tier adds it, and
     the rotation averaging's candidate edges miss it where the full run would find ``min_inliers`` or more
-    inliers after the probe found under ``probe_min_inliers`` (one pair of the 1,132 in four dev graphs)."""
+    inliers after the probe found under ``probe_min_inliers`` (1 of the 1,132
+    estimated pairs of three real_train windows and bench_speed's 30 images)."""
     todo = [p for p in pairs_between_parts(len(cameras), pairs, cfg.view_graph, active=active,
                                            bridge_min_inliers=cfg.features.affine_bridge_min_inliers) if pairs[p].probe_only]
     if not todo:
