@@ -65,6 +65,7 @@ def test_overrides_parse_text_by_field_type_in_order():
     # a stage config's own check is a usage error too, not an internal one
     ("two_view.probe_confidence=1.5", "two_view.probe_confidence: need 0 <= probe_confidence < 1"),
     ("features.affine_tilts=0", "features.affine_tilts: need max_num_features"),
+    ("two_view.probe_min_inliers=16", "need 0 <= probe_min_inliers <= min_inliers"),
 ])
 def test_bad_overrides_are_one_line_usage_errors(item, words):
     with pytest.raises(ConfigError, match=words) as err:

@@ -16,7 +16,7 @@ import pytest
 from prago_cli.config import RunConfig
 from prago_cli.evaluation import umeyama_sim3
 from prago_cli.stages.features import match_all_pairs
-from prago_cli.pipeline import _settle_probed_pairs, _Timer, reconstruct_component
+from prago_cli.pipeline import _counts, _settle_probed_pairs, _Timer, reconstruct_component
 from prago_cli.stages.two_view import TwoViewConfig, estimate_all_pairs, estimate_pair, normalise_keypoints
 from prago_cli.stages.view_graph import ViewGraph, build_view_graph
 from prago_cli.types import Evidence
@@ -216,4 +216,6 @@ def test_probed_pairs_between_parts_get_the_full_run():
                               TwoViewConfig(probe_confidence=0.0), cfg.box_association, seed=cfg.seed)[(2, 3)]
     assert not settled[(2, 3)].probe_only
     assert settled[(2, 3)].num_inliers == full.num_inliers
+    graph = build_view_graph(6, settled, cfg.view_graph, active=active)
+    assert _counts([None] * 6, active, sf.features, matches, settled, graph)["num_pairs_probe_only"] == 1  # (0, 2)
     np.testing.assert_array_equal(settled[(2, 3)].inlier_matches, full.inlier_matches)

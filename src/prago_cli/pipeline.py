@@ -589,4 +589,5 @@ def _counts(images: list[ImageInfo], active: list[int], features, matches, pairs
         "num_attach_edges": len(graph.attach_edges),
         "num_components": len(graph.components),
         "pair_status": {s: int(sum(1 for g in pairs.values() if g.status == s)) for s in sorted({g.status for g in pairs.values()})},
+        "num_pairs_probe_only": int(sum(1 for g in pairs.values() if g.probe_only)),  # two-view answer: the probe's
     }

@@ -80,6 +80,8 @@ class TwoViewConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.probe_confidence < 1.0:
             raise ValueError("need 0 <= probe_confidence < 1 (0: no probe)")
+        if not 0 <= self.probe_min_inliers <= self.min_inliers:  # a verified pair always gets the full run
+            raise ValueError("need 0 <= probe_min_inliers <= min_inliers")
 
 
 def normalise_keypoints(camera: CameraSpec, keypoints: np.ndarray) -> np.ndarray:
