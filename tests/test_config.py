@@ -65,7 +65,9 @@ def test_overrides_parse_text_by_field_type_in_order():
     # a stage config's own check is a usage error too, not an internal one
     ("two_view.probe_confidence=1.5", "two_view.probe_confidence: need 0 <= probe_confidence < 1"),
     ("features.affine_tilts=0", "features.affine_tilts: need max_num_features"),
-    ("two_view.probe_min_inliers=16", "need 0 <= probe_min_inliers <= min_inliers"),
+    ("two_view.threshold_px=-1", "need threshold_px > 0"), ("two_view.confidence=1.5", "0 < confidence < 1"),
+    ("matching.ratio=2", "need 0 < ratio <= 1"), ("features.max_image_size=-5", "need max_image_size >= 0"),
+    ("seed=-1", "seed: -1 is negative"),
 ])
 def test_bad_overrides_are_one_line_usage_errors(item, words):
     with pytest.raises(ConfigError, match=words) as err:

@@ -57,6 +57,10 @@ class RunConfig:
     bundle_adjust: BundleAdjustConfig = field(default_factory=BundleAdjustConfig)
     networks: NetworksConfig = field(default_factory=NetworksConfig)
 
+    def __post_init__(self) -> None:
+        if self.seed < 0:  # numpy's generators take no negative seed
+            raise ConfigError(f"seed: {self.seed} is negative; a seed is 0 or more")
+
     def to_dict(self) -> dict[str, Any]:
         return _to_jsonable(self)
 

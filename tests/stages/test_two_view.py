@@ -122,6 +122,9 @@ def test_probe_iterations_hand_computed():
     assert probe_iterations(200, cfg) == 0  # the probe would need more than max_iters: the full run only
     assert probe_iterations(40, TwoViewConfig(probe_confidence=0.0)) == 0
     assert probe_iterations(40, TwoViewConfig(probe_confidence=0.999)) > 619
+    # min_inliers below probe_min_inliers is a valid setting (the probe then keeps only pairs under min_inliers);
+    # 5 of 10 matches: log(0.01) / log(1 - 0.5^5) = 145.05
+    assert probe_iterations(10, TwoViewConfig(min_inliers=5)) == 146
 
 
 def test_probe_leaves_supported_pairs_to_the_full_run(noisy):

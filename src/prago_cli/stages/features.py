@@ -74,6 +74,8 @@ class FeaturesConfig:
             raise ValueError(f"unknown feature method {self.method!r} (sift, asift or auto)")
         if (self.max_num_features is not None and self.max_num_features < 1) or min(self.affine_tilts, self.affine_num_features) < 1 or min(self.affine_max_pairs, self.affine_bridge_min_inliers) < 0:
             raise ValueError("need max_num_features, affine_num_features, affine_tilts >= 1 and affine_max_pairs, affine_bridge_min_inliers >= 0")
+        if self.max_image_size < 0 or self.contrast_threshold < 0 or self.edge_threshold <= 0 or self.affine_roll_step_deg <= 0:
+            raise ValueError("need max_image_size >= 0 (0: never downscale), contrast_threshold >= 0, edge_threshold > 0 and affine_roll_step_deg > 0")
 
     @property
     def num_features(self) -> int:
@@ -93,6 +95,10 @@ class MatchingConfig:
     ratio: float = 0.8  # Lowe's ratio on descriptor distances
     mutual: bool = True  # keep only mutual nearest neighbours
     num_threads: int = 2  # pairs matched in parallel
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.ratio <= 1.0:
+            raise ValueError("need 0 < ratio <= 1")
 
 
 def _root_sift(desc: np.ndarray) -> np.ndarray:

@@ -78,10 +78,12 @@ class TwoViewConfig:
     keypoints: KeypointSelection = KeypointSelection.ALL
 
     def __post_init__(self) -> None:
+        if not (self.threshold_px > 0 and 0.0 < self.confidence < 1.0 and self.max_iters >= 1):
+            raise ValueError("need threshold_px > 0, 0 < confidence < 1 and max_iters >= 1")
+        if min(self.min_matches, self.min_inliers, self.probe_min_inliers) < 0:
+            raise ValueError("need min_matches, min_inliers, probe_min_inliers >= 0")
         if not 0.0 <= self.probe_confidence < 1.0:
             raise ValueError("need 0 <= probe_confidence < 1 (0: no probe)")
-        if not 0 <= self.probe_min_inliers <= self.min_inliers:  # a verified pair always gets the full run
-            raise ValueError("need 0 <= probe_min_inliers <= min_inliers")
 
 
 def normalise_keypoints(camera: CameraSpec, keypoints: np.ndarray) -> np.ndarray:
@@ -224,7 +226,8 @@ def estimate_pair(
     probe = probe_iterations(len(used), cfg)
     if probe:  # the probe (TwoViewConfig): the same seed, fewer iterations
         sol = solve_essential(x1, x2, focal, replace(cfg, max_iters=probe), pair_seed(seed, i, j))
-        geom.probe_only = sol is None or int(sol[2].sum()) < cfg.probe_min_inliers
+        # never above min_inliers: a pair the probe verifies gets the full run
+        geom.probe_only = sol is None or int(sol[2].sum()) < min(cfg.probe_min_inliers, cfg.min_inliers)
     if not geom.probe_only:
         sol = solve_essential(x1, x2, focal, cfg, pair_seed(seed, i, j))
     if sol is None:
