@@ -83,9 +83,12 @@ class RssSampler:
         self.label = label
 
 
-def colmap_features(db: Path, images: Path, model: str, params: str, num_threads: int | None = None) -> None:
+def colmap_features(db: Path, images: Path, model: str, params: str, num_threads: int | None = None,
+                    per_image: dict[str, list[float]] | None = None) -> None:
     """pycolmap's SIFT of every image in ``images`` into a fresh database ``db``: one camera with the given intrinsics
-    (COLMAP model name, parameters as a string), on the CPU, ``num_threads`` (None: pycolmap's default, all)."""
+    (COLMAP model name, parameters as a string), on the CPU, ``num_threads`` (None: pycolmap's default, all).
+    ``per_image``: one camera per image instead, each with its parameters (image name -> list, the same model),
+    written into the database after extraction."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
@@ -98,8 +101,19 @@ def colmap_features(db: Path, images: Path, model: str, params: str, num_threads
     ext = pycolmap.FeatureExtractionOptions()
     if num_threads is not None:
         ext.num_threads = num_threads
-    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+    mode = pycolmap.CameraMode.SINGLE if per_image is None else pycolmap.CameraMode.PER_IMAGE
+    pycolmap.extract_features(db, images, camera_mode=mode, reader_options=reader,
                               extraction_options=ext, device=pycolmap.Device.cpu)
+    if per_image is not None:
+        database = pycolmap.Database.open(str(db))
+        try:
+            for image in database.read_all_images():
+                cam = database.read_camera(image.camera_id)
+                cam.params = per_image[image.name]
+                cam.has_prior_focal_length = True
+                database.update_camera(cam)
+        finally:
+            database.close()
 
 
 def run_worker(args: list[str], timeout: float = 900.0) -> dict:

@@ -3,7 +3,10 @@ outside: ``pycolmap.extract_features`` + ``match_exhaustive`` (or ``match_image_
 ``global_mapping`` without its bundle adjustment, on the CPU, every thread (pycolmap's defaults, -1), the given
 intrinsics for every image, seed 0. Nothing is sampled inside it.
 
-    _glomap_process.py IMAGES WORKDIR MODEL PARAMS [--pairs FILE] [--ba]
+    _glomap_process.py IMAGES WORKDIR MODEL PARAMS [--pairs FILE] [--cameras FILE] [--ba]
+
+``--cameras FILE``: per-image intrinsics, prago's ``--cameras-file`` JSON (``{"<image>": {"model": ..., "params": [...]}}``,
+every image the same model as MODEL).
 """
 
 from __future__ import annotations
@@ -21,9 +24,14 @@ def main(argv: list[str]) -> int:
     images, work, model, params = Path(argv[0]), Path(argv[1]), argv[2], argv[3]
     rest = argv[4:]
     pairs = Path(rest[rest.index("--pairs") + 1]) if "--pairs" in rest else None
+    per_image = None
+    if "--cameras" in rest:
+        import json
+
+        per_image = {name: c["params"] for name, c in json.loads(Path(rest[rest.index("--cameras") + 1]).read_text()).items()}
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
-    colmap_features(db, images, model, params)
+    colmap_features(db, images, model, params, per_image=per_image)
     if pairs is None:
         pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
     else:

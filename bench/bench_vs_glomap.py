@@ -18,6 +18,8 @@ Cases:
 - ``example``: the shipped 8-image example (``examples/tum_fr3_office``; needs only the repository).
 - ``tum`` / ``fountain``: the 20 seeded 8-image subsets of ``../shared/data/<set>/subsets.json`` (``--limit``);
   one pair of processes per subset (``--repeat`` is per subset), the medians over the subsets.
+- ``thirty``: ``bench_speed.py``'s 30 images (16 TUM frames and 14 zoomed crops with their own intrinsics, which
+  both tools get); the ground truth of a crop is its frame's pose.
 - ``dino:N``: N images of ``../shared/data/real_train/dino`` (363 views on a hemisphere, 640 x 480), evenly spaced
   in name order; boxes from ``prago detect`` (made once for all 363 images, cached in ``.bench_cache``). Any other
   ``real_train`` scene the same way (``fox:30``, ``dtu_scan65:30``), its boxes detected on the N images. GLOMAP runs
@@ -50,7 +52,8 @@ EXAMPLE = ROOT / "examples" / "tum_fr3_office"
 EXAMPLE_INTRINSICS = ("PINHOLE", "535.4,539.2,320.1,247.6")
 
 
-def glomap_process(images: Path, work: Path, model: str, params: str, pairs: Path | None = None, ba: bool = False) -> dict:
+def glomap_process(images: Path, work: Path, model: str, params: str, pairs: Path | None = None, ba: bool = False,
+                   cameras: Path | None = None) -> dict:
     """One GLOMAP process (``_glomap_process.py``; ``ba``: with its bundle adjustment): wall, CPU, peak memory."""
     import shutil
 
@@ -59,6 +62,8 @@ def glomap_process(images: Path, work: Path, model: str, params: str, pairs: Pat
     cmd = [sys.executable, str(ROOT / "bench" / "_glomap_process.py"), str(images), str(work), model, params]
     if pairs is not None:
         cmd += ["--pairs", str(pairs)]
+    if cameras is not None:
+        cmd += ["--cameras", str(cameras)]
     if ba:
         cmd.append("--ba")
     with open(work / "stderr.txt", "wb") as err:
@@ -75,7 +80,8 @@ def glomap_process(images: Path, work: Path, model: str, params: str, pairs: Pat
 
 def prago_process(images: Path, boxes: Path, out: Path, model: str, params: str, extra: list[str]) -> dict:
     """One ``prago run`` process (``_common.cli_run``): wall, CPU, peak memory (process + networks' worker)."""
-    r = cli_run([str(images), str(boxes), "--camera-model", model, "--camera-params", params, *extra], out, check=False)
+    intrinsics = ["--camera-model", model, "--camera-params", params] if model else []  # else --cameras-file in extra
+    r = cli_run([str(images), str(boxes), *intrinsics, *extra], out, check=False)
     if "error" in r:
         return r
     r["peak_mb"] = peak_total(r)
@@ -90,6 +96,33 @@ def accuracy(gt: Path, out: Path, names: list[str]) -> dict:
     ev = evaluate_model_dir(gt, out, names)
     return {"rot_mean_deg": ev["rot_mean_deg"] if ev["n_registered"] else None, "registered": ev["n_registered"] / len(names),
             "rot_median_deg": ev["rot_median_deg"]}
+
+
+def thirty_case(work: Path) -> tuple[Path, Path, Path, Path, list[str]]:
+    """bench_speed's 30 images (16 TUM frames, 14 zoomed crops with their own intrinsics) and a ground truth for them:
+    a crop has the pose of the frame it was cut from (a crop and resize change only the intrinsics)."""
+    from bench_speed import make_thirty
+
+    made = make_thirty(work / "thirty")
+    if not made:
+        raise FileNotFoundError(SHARED_DATA / "tum_fr3_office")
+    images, boxes, cameras = made
+    names = sorted(p.name for p in images.iterdir())
+    # COLMAP text model: each images.txt entry is a pose line and a 2D-points line (left empty here)
+    src = SHARED_DATA / "tum_fr3_office" / "gt"
+    # pose lines have 10 fields; a 2D-points line has a multiple of 3
+    lines = [ln.split() for ln in (src / "images.txt").read_text().splitlines() if not ln.startswith("#") and len(ln.split()) == 10]
+    poses = {f[9]: f[1:9] for f in lines}
+    gt_dir = work / "thirty" / "gt"
+    gt_dir.mkdir(parents=True, exist_ok=True)
+    (gt_dir / "cameras.txt").write_text((src / "cameras.txt").read_text())
+    (gt_dir / "points3D.txt").write_text("")
+    rows = []
+    for k, name in enumerate(names, start=1):
+        q_t_cam = poses[name.split("_", 2)[2] if name.startswith("crop_") else name]
+        rows.append(" ".join([str(k), *q_t_cam[:7], q_t_cam[7], name]) + "\n")
+    (gt_dir / "images.txt").write_text("\n".join(rows) + "\n")
+    return images, boxes, cameras, gt_dir, names
 
 
 def scene_case(name: str, n: int, work: Path) -> tuple[Path, Path, Path, list[str]]:
@@ -112,14 +145,19 @@ def scene_case(name: str, n: int, work: Path) -> tuple[Path, Path, Path, list[st
 
 
 def measure_case(label: str, images: Path, boxes: Path, gt: Path, names: list[str], model: str, params: str, work: Path,
-                 repeat: int, extra: list[str], glomap: bool) -> dict:
+                 repeat: int, extra: list[str], glomap: bool, cameras: Path | None = None) -> dict:
+    """``cameras``: per-image intrinsics (prago's ``--cameras-file``) instead of ``model`` / ``params`` for prago; GLOMAP
+    gets them too, ``model`` naming their camera model."""
     rows = {"prago": [], "glomap": []}
     for k in range(repeat):
-        rp = prago_process(images, boxes, work / "prago", model, params, extra)
+        if cameras is None:
+            rp = prago_process(images, boxes, work / "prago", model, params, extra)
+        else:
+            rp = prago_process(images, boxes, work / "prago", "", "", [*extra, "--cameras-file", str(cameras)])
         rp.update(accuracy(gt, work / "prago", names) if "error" not in rp else {"rot_mean_deg": None, "registered": 0.0})
         rows["prago"].append(rp)
         if glomap:
-            rg = glomap_process(images, work / "glomap", model, params)
+            rg = glomap_process(images, work / "glomap", model, params, cameras=cameras)
             rg.update(accuracy(gt, work / "glomap" / "sparse", names) if "error" not in rg else {"rot_mean_deg": None, "registered": 0.0})
             rows["glomap"].append(rg)
         line = f"{label} #{k}: prago {rp['wall_s']:.2f} s" + (f", GLOMAP {rows['glomap'][-1]['wall_s']:.2f} s" if glomap else "")
@@ -242,6 +280,15 @@ def main() -> None:
                 images = link_subset(dataset / "images", names, work / gid / "images")
                 rows.append(measure_case(f"{case} {gid}", images, dataset / "boxes.json", dataset / "gt", names, model, params_s,
                                          work / gid, args.repeat, extra, True))
+        elif case == "thirty":
+            try:
+                images, boxes, cameras, gt_dir, names = thirty_case(args.workdir)
+            except FileNotFoundError as err:
+                print(f"bench: {err} is absent (../shared/data is not part of this repository); case {case} skipped", file=sys.stderr)
+                continue
+            model, params = gt_intrinsics(SHARED_DATA / "tum_fr3_office")
+            params_s = ",".join(f"{p:g}" for p in params)
+            rows = [measure_case(case, images, boxes, gt_dir, names, model, params_s, work, args.repeat, extra, True, cameras=cameras)]
         elif ":" in case:
             name, n = case.split(":")[0], int(case.split(":")[1])
             try:
@@ -259,7 +306,7 @@ def main() -> None:
                 raw[f"{case} exhaustive"] = [{"prago": [rx], "glomap": []}]
                 later.append(summarise(f"{case}, prago --pairs exhaustive", [{"prago": [rx], "glomap": []}]))
         else:
-            raise SystemExit(f"bench: unknown case {case!r} (example, tum, fountain, SCENE:N)")
+            raise SystemExit(f"bench: unknown case {case!r} (example, tum, fountain, thirty, SCENE:N)")
         raw[case] = rows
         summaries.append(summarise(case, rows))
         summaries += later
