@@ -32,7 +32,7 @@ from prago_cli.stages.pairs import select_pairs
 from prago_cli.stages.rotation_averaging import average_rotations, matches_explained_score
 from prago_cli.stages.translation_averaging import position_cameras, weakly_constrained
 from prago_cli.stages.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
-from prago_cli.stages.two_view import estimate_all_pairs, normalise_keypoints
+from prago_cli.stages.two_view import config_for_images, estimate_all_pairs, normalise_keypoints
 from prago_cli.stages.view_graph import ViewGraph, build_view_graph, components_of, edge_arrays, pairs_between_parts
 from prago_cli.types import CameraSpec, Evidence, ImageBoxes, ImageFeatures, ImageInfo, ModelResult, PairGeometry, RunResult
 
@@ -429,7 +429,8 @@ def _two_view_evidence(images, cameras, boxes, active, cfg: RunConfig, timer: _T
     with timer.stage("matching"):
         matches = match_all_pairs(features, cfg.matching, pairs=pair_list, progress=progress)
     with timer.stage("two_view"):
-        pairs = estimate_all_pairs(cameras, features, matches, boxes, cfg.two_view, cfg.box_association, cfg.num_threads, cfg.seed, progress)
+        two_view_cfg = config_for_images(cfg.two_view, len(active))  # the probe from probe_min_images images
+        pairs = estimate_all_pairs(cameras, features, matches, boxes, two_view_cfg, cfg.box_association, cfg.num_threads, cfg.seed, progress)
         pairs = _settle_probed_pairs(cameras, features, matches, boxes, pairs, active, cfg, progress)
     affine_pass = None
     if cfg.features.method == "auto":

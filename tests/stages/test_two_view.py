@@ -10,6 +10,7 @@ from prago_cli.geometry.rigid import Rigid3
 from prago_cli.geometry.rotations import so3_exp
 from prago_cli.stages.two_view import (
     TwoViewConfig,
+    config_for_images,
     cross3,
     estimate_all_pairs,
     estimate_pair,
@@ -125,6 +126,13 @@ def test_probe_iterations_hand_computed():
     # min_inliers below probe_min_inliers is a valid setting (the probe then keeps only pairs under min_inliers);
     # 5 of 10 matches: log(0.01) / log(1 - 0.5^5) = 145.05
     assert probe_iterations(10, TwoViewConfig(min_inliers=5)) == 146
+
+
+def test_the_probe_runs_from_probe_min_images():
+    cfg = TwoViewConfig()  # probe_min_images 16
+    assert config_for_images(cfg, 8).probe_confidence == 0.0
+    assert config_for_images(cfg, 16) is cfg and config_for_images(cfg, 30).probe_confidence == 0.99
+    assert config_for_images(TwoViewConfig(probe_min_images=0), 2).probe_confidence == 0.99
 
 
 def test_probe_leaves_supported_pairs_to_the_full_run(noisy):

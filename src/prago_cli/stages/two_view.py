@@ -70,6 +70,10 @@ class TwoViewConfig:
     # the full run to the probed pairs that the view graph's weak tiers could use. 0 turns the probe off.
     probe_confidence: float = 0.99
     probe_min_inliers: int = 10
+    # the probe runs on runs of this many images or more (pipeline): below, every pair gets the full run. On 8 images
+    # it saved nothing (TUM subsets' two-view time 10.1 s in all, against 10.6 s with it) yet changed 237 of 1,600
+    # real_train 8-image graphs (its lost weak pairs inside parts; 8380 -> 8413 cameras under 5 deg)
+    probe_min_images: int = 16
     min_matches: int = 15  # pairs with fewer putative matches are not estimated
     min_inliers: int = 15  # an estimated pair needs this many cheirality inliers to become an edge
     # "all": every putative match (the default: on the TUM subsets, 4 RANSAC seeds, the median per-subset
@@ -80,8 +84,8 @@ class TwoViewConfig:
     def __post_init__(self) -> None:
         if not (self.threshold_px > 0 and 0.0 < self.confidence < 1.0 and self.max_iters >= 1):
             raise ValueError("need threshold_px > 0, 0 < confidence < 1 and max_iters >= 1")
-        if min(self.min_matches, self.min_inliers, self.probe_min_inliers) < 0:
-            raise ValueError("need min_matches, min_inliers, probe_min_inliers >= 0")
+        if min(self.min_matches, self.min_inliers, self.probe_min_inliers, self.probe_min_images) < 0:
+            raise ValueError("need min_matches, min_inliers, probe_min_inliers, probe_min_images >= 0")
         if not 0.0 <= self.probe_confidence < 1.0:
             raise ValueError("need 0 <= probe_confidence < 1 (0: no probe)")
 
@@ -151,6 +155,11 @@ def solve_essential(
 
 
 PROBE_MIN_ITERATIONS = 50
+
+
+def config_for_images(cfg: TwoViewConfig, num_images: int) -> TwoViewConfig:
+    """``cfg`` for a run of ``num_images`` images: the probe off below ``cfg.probe_min_images``."""
+    return cfg if num_images >= cfg.probe_min_images else replace(cfg, probe_confidence=0.0)
 
 
 def probe_iterations(num_matches: int, cfg: TwoViewConfig) -> int:
