@@ -32,7 +32,7 @@ from prago_cli.stages.pairs import select_pairs
 from prago_cli.stages.rotation_averaging import average_rotations, matches_explained_score
 from prago_cli.stages.translation_averaging import position_cameras, weakly_constrained
 from prago_cli.stages.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
-from prago_cli.stages.two_view import config_for_images, estimate_all_pairs, normalise_keypoints
+from prago_cli.stages.two_view import config_for_images, estimate_all_pairs, normalise_keypoints, without_probe
 from prago_cli.stages.view_graph import ViewGraph, build_view_graph, components_of, edge_arrays, pairs_between_parts
 from prago_cli.types import CameraSpec, Evidence, ImageBoxes, ImageFeatures, ImageInfo, ModelResult, PairGeometry, RunResult
 
@@ -506,12 +506,14 @@ def _settle_probed_pairs(cameras, features, matches, boxes, pairs, active, cfg: 
     the rotation averaging's candidate edges miss it where the full run would find ``min_inliers`` or more
     inliers after the probe found under ``probe_min_inliers`` (1 of the 1,132
     estimated pairs of three real_train windows and bench_speed's 30 images)."""
+    if not any(g.probe_only for g in pairs.values()):  # the probe was off or kept nothing
+        return pairs
     todo = [p for p in pairs_between_parts(len(cameras), pairs, cfg.view_graph, active=active,
                                            bridge_min_inliers=cfg.features.affine_bridge_min_inliers) if pairs[p].probe_only]
     if not todo:
         return pairs
-    full = dataclasses.replace(cfg.two_view, probe_confidence=0.0)
-    settled = estimate_all_pairs(cameras, features, {p: matches[p] for p in todo}, boxes, full, cfg.box_association, cfg.num_threads, cfg.seed, progress)
+    settled = estimate_all_pairs(cameras, features, {p: matches[p] for p in todo}, boxes, without_probe(cfg.two_view), cfg.box_association,
+                                 cfg.num_threads, cfg.seed, progress)
     return {**pairs, **settled}
 
 
@@ -547,8 +549,8 @@ def _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg: 
         new_matches = match_upgraded_pairs(dict(zip(upgraded, ups)), todo, cfg.matching, progress)
     with timer.stage("two_view"):
         # the full USAC run for every re-matched pair (no probe): these are the pairs that decide how the parts join
-        full = dataclasses.replace(cfg.two_view, probe_confidence=0.0)
-        new_pairs = estimate_all_pairs(cameras, features, new_matches, boxes, full, cfg.box_association, cfg.num_threads, cfg.seed, progress)
+        new_pairs = estimate_all_pairs(cameras, features, new_matches, boxes, without_probe(cfg.two_view), cfg.box_association,
+                                       cfg.num_threads, cfg.seed, progress)
     matches, pairs = dict(matches), dict(pairs)
     improved = 0
     for p in todo:

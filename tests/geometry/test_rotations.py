@@ -18,6 +18,7 @@ from prago_cli.geometry.rotations import (
     quat_to_matrix,
     random_rotation,
     rotation_angle,
+    cross3,
     skew,
     so3_exp,
     so3_log,
@@ -257,3 +258,9 @@ def test_rigid3_inverse_composition_and_centre(rng):
     np.testing.assert_allclose((a.matrix() @ np.r_[X[0], 1.0])[:3], a.apply(X[0]), atol=1e-12)
     rel = relative_pose(a, b)  # cam2_from_cam1 = b * a^-1
     np.testing.assert_allclose(rel.apply(a.apply(X)), b.apply(X), atol=1e-12)
+
+
+@pytest.mark.parametrize("shape_a, shape_b", [((50, 3), (50, 3)), ((7, 1, 3), (1, 40, 3)), ((3,), (3,))])
+def test_cross3_is_np_cross_to_the_last_bit(rng, shape_a, shape_b):
+    a, b = rng.normal(size=shape_a), rng.normal(size=shape_b)
+    np.testing.assert_array_equal(cross3(a, b), np.cross(a, b))

@@ -11,7 +11,6 @@ from prago_cli.geometry.rotations import so3_exp
 from prago_cli.stages.two_view import (
     TwoViewConfig,
     config_for_images,
-    cross3,
     estimate_all_pairs,
     estimate_pair,
     normalise_keypoints,
@@ -158,12 +157,6 @@ def test_probe_answers_for_unrelated_views(noisy):
     np.testing.assert_array_equal(short.inlier_matches, g.inlier_matches)
     off = _estimate(scene, sf, boxes, 0, 1, matches, cfg=TwoViewConfig(probe_confidence=0.0), seed=2)
     assert not off.probe_only and off.status in ("few_inliers", "ransac_failed")
-
-
-@pytest.mark.parametrize("shape_a, shape_b", [((50, 3), (50, 3)), ((7, 1, 3), (1, 40, 3)), ((3,), (3,))])
-def test_cross3_is_np_cross_to_the_last_bit(rng, shape_a, shape_b):
-    a, b = rng.normal(size=shape_a), rng.normal(size=shape_b)
-    np.testing.assert_array_equal(cross3(a, b), np.cross(a, b))
 
 
 def test_pair_seed_depends_on_the_pair():

@@ -19,6 +19,15 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of (..., 3) arrays (broadcast): the same products and differences, so the same values to
+    the last bit, without ``np.cross``'s axis handling, which cost most of the rotation hypotheses' scoring
+    (4.5 of 9.4 s of :func:`prago_cli.stages.two_view.translation_given_rotation` on 30 fox images)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Axis-angle vector(s) (..., 3) -> rotation matrices (..., 3, 3) (Rodrigues)."""
     w = np.asarray(w, dtype=float)

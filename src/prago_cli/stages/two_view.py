@@ -23,6 +23,7 @@ import numpy as np
 from prago_cli.stages.box_association import BoxAssociationConfig, associate_boxes, matches_in_box_pairs
 from prago_cli.geometry.midpoint import midpoint_depths, midpoints
 from prago_cli.geometry.rigid import Rigid3
+from prago_cli.geometry.rotations import cross3
 from prago_cli.types import BoxMatches, CameraSpec, ImageBoxes, ImageFeatures, PairGeometry, StrChoice
 
 Progress = Callable[[str, int, int], None]
@@ -157,9 +158,14 @@ def solve_essential(
 PROBE_MIN_ITERATIONS = 50
 
 
+def without_probe(cfg: TwoViewConfig) -> TwoViewConfig:
+    """``cfg`` with the probe off: every pair gets the full USAC run."""
+    return replace(cfg, probe_confidence=0.0)
+
+
 def config_for_images(cfg: TwoViewConfig, num_images: int) -> TwoViewConfig:
     """``cfg`` for a run of ``num_images`` images: the probe off below ``cfg.probe_min_images``."""
-    return cfg if num_images >= cfg.probe_min_images else replace(cfg, probe_confidence=0.0)
+    return cfg if num_images >= cfg.probe_min_images else without_probe(cfg)
 
 
 def probe_iterations(num_matches: int, cfg: TwoViewConfig) -> int:
@@ -281,15 +287,6 @@ def estimate_all_pairs(
     return out
 
 
-def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``np.cross`` of (..., 3) arrays (broadcast): the same products and differences, so the same values to
-    the last bit, without ``np.cross``'s axis handling, which cost most of the rotation hypotheses' scoring
-    (4.5 of 9.4 s of :func:`translation_given_rotation` on 30 fox images)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
-
-
 def translation_given_rotation(
     x1: np.ndarray, x2: np.ndarray, R: np.ndarray, focal: float, threshold_px: float = 2.0, num_samples: int = 64, seed: int = 0
 ) -> tuple[np.ndarray | None, np.ndarray]:
@@ -328,8 +325,8 @@ def translation_given_rotation(
     Ex1_0 = c1 * p2 - c2 * p1  # the first two rows of [t]x R x1
     Ex1_1 = c2 * p0 - c0 * p2
     # the first two rows of R^T (x2 x t) = (R^T x2) x (R^T t)
-    k = cand @ R  # rows: R^T t (K, 3)
-    k0, k1, k2 = k[:, 0:1], k[:, 1:2], k[:, 2:3]
+    tc = cand @ R  # rows: R^T t (K, 3)
+    k0, k1, k2 = tc[:, 0:1], tc[:, 1:2], tc[:, 2:3]
     g0, g1, g2 = np.ascontiguousarray((h2 @ R).T)  # R^T x2
     Etx2_0 = g1 * k2 - g2 * k1
     Etx2_1 = g2 * k0 - g0 * k2
