@@ -76,6 +76,8 @@ def test_the_run_matches_prago_run_on_the_whole_example(tmp_path):
     from prago_cli.lab.real_graphs import EvidenceCache, GraphsConfig, run_subset
 
     cfg = GraphsConfig(size=8)
+    # the scene-wide cache holds full two-view runs: prago run's below two_view.probe_min_images (16) images
+    assert cfg.run_config().two_view.probe_confidence == 0.0 and cfg.run_config().two_view.probe_min_images > 8
     scene = load_scene(EXAMPLE)
     cache = EvidenceCache(scene, cfg.run_config(), tmp_path)
     subset = tuple(range(8))

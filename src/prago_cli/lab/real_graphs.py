@@ -74,7 +74,14 @@ class GraphsConfig:
             raise ValueError("need num_graphs >= 1, 0 < max_view_angle_deg <= 180, seed >= 0")
 
     def run_config(self) -> RunConfig:
-        return apply_overrides(RunConfig(seed=self.seed), list(self.overrides))
+        """The run's configuration, with every pair given the full two-view run (the probe off). ``prago run``
+        probes only from ``two_view.probe_min_images`` (16) images, and then gives the full run to every probed pair
+        its view graph can use (``pipeline._settle_probed_pairs``); the cache here is shared by all of a scene's
+        subsets, so it holds the full-run answer, which is exactly ``prago run``'s below 16 images."""
+        from prago_cli.stages.two_view import without_probe
+
+        cfg = apply_overrides(RunConfig(seed=self.seed), list(self.overrides))
+        return dataclasses.replace(cfg, two_view=without_probe(cfg.two_view))
 
 
 @dataclass
