@@ -78,3 +78,23 @@ def test_progress_reports_counts_for_every_long_stage():
         assert seen[stage][-1] == (total, total), stage
     done, total = seen["rotation_averaging"][-1]
     assert done == total and 1 < total <= cfg.rotation.num_hypotheses  # the distinct spanning trees tried
+
+
+def test_the_edge_reliability_network_is_off_by_default_and_weighs_pairs_when_on(output, tmp_path):
+    """Off by default (no edge_reliability in the stats, no pair judged); on, it judges every pair with a pose,
+    weighs them and, with a bridge threshold, cuts nothing on the example, whose views strong pairs hold."""
+    from prago_cli.stages.edge_reliability import UNRELIABLE, candidate_pairs
+
+    res = output.result
+    assert res.stats["edge_reliability"] is None and all(g.reliability is None for g in res.pairs.values())
+    cfg = RunConfig(seed=0).replace(cameras={"camera_model": "PINHOLE", "camera_params": (535.4, 539.2, 320.1, 247.6)},
+                                    networks={"edges": "on", "edge_bridge_threshold": 0.1})
+    on = prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", cfg).result
+    rep = on.stats["edge_reliability"]
+    judged = candidate_pairs(res.pairs)
+    assert rep["num_judged"] == len(judged) > 10 and rep["num_dropped"] == 0 and rep["dropped"] == []
+    assert all(0.0 < on.pairs[p].reliability <= 1.0 for p in judged)
+    assert not any(g.status == UNRELIABLE for g in on.pairs.values())
+    assert sorted(on.models[0].image_ids) == list(range(8)) and "edge_reliability" in on.timings
+    with pytest.raises(Exception, match="edge_bridge_threshold"):
+        RunConfig().replace(networks={"edge_bridge_threshold": 0.9})  # above edge_threshold

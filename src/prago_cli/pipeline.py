@@ -25,6 +25,7 @@ from prago_cli.io.boxes import load_boxes
 from prago_cli.io.cameras import resolve_cameras
 from prago_cli.io.images import check_image_file, list_images
 from prago_cli.networks.guard import check_refined, choose_rotations, consult_decision, resolve_networks, skip_networks
+from prago_cli.stages.edge_reliability import judge_pairs
 from prago_cli.stages.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
 from prago_cli.stages.confidence import (CONFIDENCE_WARN_BELOW, SUPPORT_COLUMNS, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params,
                                         predict)
@@ -306,15 +307,24 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
     """The stages in order (see the module docstring); :func:`run` owns the networks' loader."""
     timer = _Timer(progress)
     confidence = ConfidenceWeights(cfg)
+    edge_weights = EdgeWeights(cfg)
     with timer.stage("inputs"):
         images, boxes_by_index, cameras, warnings = _read_inputs(images_dir, boxes_path, cfg)
     boxes, active, left_out = _images_with_boxes(images, boxes_by_index, boxes_path)
     ev, affine_pass, pairs_report = _two_view_evidence(images, cameras, boxes, active, cfg, timer, progress)
+    edge_report = None
+    if edge_weights.get() is not None:
+        with timer.stage("edge_reliability"):
+            ev.pairs, edge_report = judge_pairs(len(images), ev.pairs, edge_weights.params, cfg.networks.edge_threshold, cfg.networks.edge_bridge_threshold,
+                                                cfg.networks.edge_weight_floor)
+        edge_report["dropped"] = [{"image1": images[i].name, "image2": images[j].name, "probability": p} for i, j, p in edge_report["dropped"]]
+    warnings += edge_weights.notes
     with timer.stage("view_graph"):
         graph = build_view_graph(len(images), ev.pairs, cfg.view_graph, active=active)
         left_out.update({images[k].name: reason for k, reason in graph.left_out.items()})
     counts = _counts(images, active, ev.features, ev.matches, ev.pairs, graph)
     counts["pair_selection"] = pairs_report
+    counts["edge_reliability"] = edge_report  # None: the network did not run (off, or no weights)
     if affine_pass is not None:
         counts["affine_pass"] = affine_pass
     decision = consult_decision(graph, ev.pairs, cfg)
@@ -348,34 +358,73 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
                      stats=counts, timings=timer.timings, config=cfg.to_dict(), warnings=warnings)
 
 
-class ConfidenceWeights:
-    """The confidence network's weights: found when the run starts (``networks.confidence=on`` without them is
-    an error, exit code 6, before any work), read when the first component needs them. Under ``auto`` a run
-    without weights, or with an unreadable file (a note in ``notes``), has no confidence; ``off`` never looks."""
+class _NumpyWeights:
+    """A numpy network's weights: found when the run starts (``on`` without them is an error, exit code 6, before
+    any work), read when first needed. Under ``auto`` a run without weights, or with an unreadable file (a note in
+    ``notes``), goes without the network; ``off`` never looks."""
 
-    def __init__(self, cfg: RunConfig):
+    what = ""  # the network's name in messages
+    without = ""  # what a run without it lacks
+
+    def __init__(self, mode: str, path: Path | None, file_name: str):
         from prago_cli.errors import WeightsError
-        from prago_cli.networks.weights import find_confidence_weights
 
-        self.params: ConfidenceParams | None = None
+        self.params = None
         self.notes: list[str] = []
-        self.strict = cfg.networks.confidence == "on"
-        self.path = None if cfg.networks.confidence == "off" else find_confidence_weights(cfg.networks.weights_dir)
+        self.strict = mode == "on"
+        self.path = None if mode == "off" else path
         if self.path is None and self.strict:
-            raise WeightsError("no confidence weights (confidence_v1.npz) in the weights folders; prago info lists them")
+            raise WeightsError(f"no {self.what} weights ({file_name}) in the weights folders; prago info lists them")
 
-    def get(self) -> ConfidenceParams | None:
+    def _load(self, path: Path):
+        raise NotImplementedError
+
+    def get(self):
         if self.params is None and self.path is not None:
             try:
-                self.params = load_params(self.path)
-            except Exception as err:  # noqa: BLE001 - a damaged file: the run goes on without the confidence
+                self.params = self._load(self.path)
+            except Exception as err:  # noqa: BLE001 - a damaged file: the run goes on without the network
                 from prago_cli.errors import WeightsError
 
                 if self.strict:
-                    raise WeightsError(f"cannot read the confidence weights: {err}", path=self.path) from err
-                self.notes.append(f"confidence weights unreadable ({self.path}: {type(err).__name__}); no per-camera confidence")
+                    raise WeightsError(f"cannot read the {self.what} weights: {err}", path=self.path) from err
+                self.notes.append(f"{self.what} weights unreadable ({self.path}: {type(err).__name__}); {self.without}")
                 self.path = None
         return self.params
+
+
+class ConfidenceWeights(_NumpyWeights):
+    """The per-camera confidence's weights (``networks.confidence``)."""
+
+    what = "confidence"
+    without = "no per-camera confidence"
+
+    def __init__(self, cfg: RunConfig):
+        from prago_cli.networks.weights import CONFIDENCE_FILE, find_confidence_weights
+
+        mode = cfg.networks.confidence
+        super().__init__(mode, None if mode == "off" else find_confidence_weights(cfg.networks.weights_dir), CONFIDENCE_FILE)
+
+    def _load(self, path: Path) -> ConfidenceParams:
+        return load_params(path)
+
+
+class EdgeWeights(_NumpyWeights):
+    """The edge-reliability network's weights (``networks.edges``)."""
+
+    what = "edge-reliability"
+    without = "every estimated pair kept"
+
+    def __init__(self, cfg: RunConfig):
+        from prago_cli.networks.weights import EDGES_FILE, find_edge_weights
+
+        mode = cfg.networks.edges
+        super().__init__(mode, None if mode == "off" else find_edge_weights(cfg.networks.weights_dir), EDGES_FILE)
+
+    def _load(self, path: Path):
+        from prago_cli.stages.edge_reliability import load_params as load_edge_params
+
+        return load_edge_params(path)
 
 
 def _read_inputs(images_dir: Path, boxes_path: Path, cfg: RunConfig):

@@ -154,6 +154,7 @@ class PairGeometry:
     num_inliers: int = 0  # inliers of the essential matrix that pass the cheirality check
     median_tri_angle_deg: float = 0.0  # median triangulation angle of the inliers
     probe_only: bool = False  # the estimate is two_view's short probe's, not a full USAC run (see TwoViewConfig)
+    reliability: float | None = None  # P(rotation error < 5 deg) from stages.edge_reliability; None: not judged
 
     @property
     def pair(self) -> tuple[int, int]:

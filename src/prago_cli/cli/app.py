@@ -29,7 +29,7 @@ class _LazyGroup(click.Group):
 
     LAZY = {"synth": ("prago_cli.lab.synth.commands", "synth"), "train": ("prago_cli.lab.commands", "train_cmd"),
             "bench": ("prago_cli.lab.commands", "bench_cmd"), "graphs": ("prago_cli.lab.commands", "graphs_cmd"),
-            "train-confidence": ("prago_cli.lab.commands", "train_confidence_cmd")}
+            "train-confidence": ("prago_cli.lab.commands", "train_confidence_cmd"), "train-edges": ("prago_cli.lab.commands", "train_edges_cmd")}
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted(set(super().list_commands(ctx)) | set(self.LAZY))

@@ -145,6 +145,29 @@ def train_confidence_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet
     click.echo(json.dumps(info, indent=1))
 
 
+@click.command("train-edges", context_settings=CONTEXT_SETTINGS)
+@click.argument("graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Folder for edge_reliability_v1.{pt,npz,json} and EDGES.md.")
+@click.option("--dev", "dev_graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
+              help="Graphs of scenes never trained on (prago graphs --subsets on the dev sets): metrics only.")
+@click.option("--config", "config_path", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
+              help="JSON EdgeTrainConfig fields, \"threshold\" and \"commands\" for the card (the shipped one: weights/edges_config.json).")
+@click.option("--no-loso", is_flag=True, help="Skip the leave-one-scene-out folds (the final model only).")
+@click.option("-q", "--quiet", is_flag=True)
+def train_edges_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet) -> None:
+    """Train the edge-reliability network on real graphs (prago graphs), leave-one-scene-out metrics, export."""
+    try:
+        from prago_cli.lab.edge_train import config_from_json, train_and_evaluate
+
+        cfg, commands, threshold = config_from_json(json.loads(Path(config_path).read_text()) if config_path else {})
+        log = (lambda m: None) if quiet else (lambda m: _console().print(m, markup=False))
+        info = train_and_evaluate(graphs, output, cfg, dev_graphs, threshold=threshold, loso=not no_loso, log=log, commands=commands)
+    except Exception as err:  # noqa: BLE001
+        fail(err)
+        return
+    click.echo(json.dumps(info, indent=1))
+
+
 def _render(out: dict) -> None:
     from rich.table import Table
 

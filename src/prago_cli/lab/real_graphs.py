@@ -291,15 +291,26 @@ def _dump(path: Path, data: dict) -> None:
 # ------------------------------------------------------------------------------------------ one graph
 
 
-def run_subset(ev: Evidence, gt: list[Rigid3], cfg: RunConfig) -> dict:
+def run_subset(ev: Evidence, gt: list[Rigid3], cfg: RunConfig, edge_params=None) -> dict:
     """``prago run``'s poses on one subset's evidence: per camera its model (or None), its rotation error
-    (deg, after the model's best global rotation) and each model's confidence inputs."""
+    (deg, after the model's best global rotation) and each model's confidence inputs. ``edge_params``
+    (:class:`~prago_cli.stages.edge_reliability.ReliabilityParams`) drops the pairs it judges unreliable first,
+    at ``cfg.networks.edge_threshold``, as ``prago run`` does; the result then says how many (``num_dropped``)."""
+    import dataclasses as _dc
+
     from prago_cli.evaluation import _rotation_alignment
     from prago_cli.geometry.rotations import angle_between
     from prago_cli.pipeline import _Timer, pose_component
     from prago_cli.stages.view_graph import build_view_graph
 
     n = len(ev.cameras)
+    dropped = None
+    if edge_params is not None:
+        from prago_cli.stages.edge_reliability import judge_pairs
+
+        pairs, rep = judge_pairs(n, ev.pairs, edge_params, cfg.networks.edge_threshold, cfg.networks.edge_bridge_threshold,
+                                                cfg.networks.edge_weight_floor)
+        ev, dropped = _dc.replace(ev, pairs=pairs), rep["num_dropped"]
     graph = build_view_graph(n, ev.pairs, cfg.view_graph, active=list(range(n)))
     model = [None] * n
     err = [None] * n
@@ -315,7 +326,10 @@ def run_subset(ev: Evidence, gt: list[Rigid3], cfg: RunConfig) -> dict:
         ci = poses.confidence_inputs
         models.append({"images": list(comp), "node_x": np.round(ci.node_x, 5).tolist(), "edge_index": ci.edge_index.tolist(),
                        "edge_x": np.round(ci.edge_x, 5).tolist(), "raw": raw_to_json(poses.confidence_raw)})
-    return {"model": model, "rot_err_deg": err, "models": models}
+    out = {"model": model, "rot_err_deg": err, "models": models}
+    if dropped is not None:
+        out["num_dropped"] = dropped
+    return out
 
 
 _ROTATIONS = ("R_rel", "R_abs")
@@ -463,7 +477,7 @@ def scene_graphs(spec: SceneSpec, cfg: GraphsConfig, cache_dir: Path | None, pro
 
 def _one_graph(scene: Scene, cache: EvidenceCache, rcfg: RunConfig, cfg: GraphsConfig, k: int, key: str, subset: tuple[int, ...], split: str):
     ev = cache.evidence(subset)
-    run = run_subset(ev, [scene.cam_from_world[g] for g in subset], rcfg) if cfg.run else None
+    run = run_subset(ev, [scene.cam_from_world[g] for g in subset], rcfg, edge_params(rcfg)[0]) if cfg.run else None
     meta = {"generator": "prago graphs", "scene": scene.name, "subset": key, "index": k, "split": split,
             "images": [scene.images[g].name for g in subset], "seed": cfg.seed, "max_view_angle_deg": cfg.max_view_angle_deg}
     return poser_graph(scene, subset, ev, run, meta)
@@ -493,6 +507,23 @@ def _graph_chunk(tasks: list, cache_dir: Path) -> list:
     return [_one_graph(scene, cache, rcfg, cfg, k, name, subset, spec.split) for _, _, k, name, subset in tasks]
 
 
+_EDGE_PARAMS: dict = {}
+
+
+def edge_params(cfg: RunConfig):
+    """(the edge-reliability weights ``prago run`` would use under ``cfg``, their sha256), read once per process;
+    (None, None) under ``networks.edges=off`` or without weights (``on`` without them: :class:`WeightsError`)."""
+    key = (str(cfg.networks.edges), cfg.networks.weights_dir)
+    if key not in _EDGE_PARAMS:
+        from prago_cli.pipeline import EdgeWeights
+        from prago_cli.networks.weights import sha256
+
+        w = EdgeWeights(cfg)
+        params = w.get()
+        _EDGE_PARAMS[key] = (params, sha256(w.path) if params is not None else None)
+    return _EDGE_PARAMS[key]
+
+
 def build_graphs(specs: list[SceneSpec], out: Path, cfg: GraphsConfig = GraphsConfig(), cache_dir: Path | None = None,
                  overwrite: bool = False, progress: Progress | None = None, workers: int = 1) -> GraphsReport:
     """Write every scene's graphs to ``out`` (PoserNet JSON, splits as the specs say). Returns the counts.
@@ -510,6 +541,7 @@ def build_graphs(specs: list[SceneSpec], out: Path, cfg: GraphsConfig = GraphsCo
                 yield from scene_graphs(spec, cfg, cache_dir, progress, report, workers)
 
     header = {"generator": "prago graphs", "config": dataclasses.asdict(cfg), "run_config": cfg.run_config().to_dict(),
+              "edge_reliability_sha256": edge_params(cfg.run_config())[1] if cfg.run else None,
               "scenes": [{"name": s.name or Path(s.root).name, "split": s.split, "subsets": str(s.subsets) if s.subsets else None, "num_graphs": s.num_graphs} for s in specs]}
     report.counts = write_posernet_json(Path(out), {sp: gen(sp) for sp in splits}, header=header, overwrite=overwrite)
     return report

@@ -36,6 +36,18 @@ class NetworksConfig:
     # do not hold (networks.guard.consult_decision) | always
     consult: NetworkConsult = NetworkConsult.NEEDED
     confidence: NetworkUse = NetworkUse.AUTO  # the per-camera confidence (numpy, no torch): auto whenever its weights are found | on | off
+    # the edge-reliability network (numpy, no torch; stages.edge_reliability): off (the default) | auto whenever its
+    # weights are found | on. A judged pair under edge_threshold has its weight in the rotation averaging (the
+    # inlier count) multiplied by its probability, at least edge_weight_floor; a pair under edge_bridge_threshold
+    # that would join parts which the pairs at edge_threshold or more leave apart is left out
+    # (stages.edge_reliability.drop_unreliable; 0 leaves every pair in). Off by default: measured on real_train
+    # leave-one-scene-out (docs/networks.md), the weights lower the mean rotation error by 3 % but move the TUM
+    # dev median 0.602 -> 0.605 deg; cutting bridges at 0.1 leaves 80 % of the cameras registered, and prago eval
+    # counts the rest as failures.
+    edges: NetworkUse = NetworkUse.OFF
+    edge_threshold: float = 0.5
+    edge_bridge_threshold: float = 0.0
+    edge_weight_floor: float = 0.01
     weights_dir: str | None = None  # default: $PRAGO_WEIGHTS_DIR, the packaged weights, the repository's weights/
     rago_iterations: int | None = None  # iterations of the averaging network; None: what the weights were trained for
     max_cameras: int = 500  # larger graphs take the classical path
@@ -48,6 +60,10 @@ class NetworksConfig:
     # together, the averaging network places the parts and IRLS keeps the rotations within each part (the
     # image matches cannot judge between the parts; measured on the TUM subsets and the synthetic bench)
     arrange_parts: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.edge_bridge_threshold <= self.edge_threshold <= 1.0 or not 0.0 < self.edge_weight_floor <= 1.0:
+            raise ValueError("need 0 <= edge_bridge_threshold <= edge_threshold <= 1 and 0 < edge_weight_floor <= 1")
 
 
 class inference:

@@ -66,6 +66,7 @@ def weights_search_path() -> list[tuple[str, Path]]:
 
 
 CONFIDENCE_FILE = "confidence_v1.npz"
+EDGES_FILE = "edge_reliability_v1.npz"
 
 
 def find_confidence_weights(weights_dir: str | Path | None = None) -> Path | None:
@@ -75,6 +76,15 @@ def find_confidence_weights(weights_dir: str | Path | None = None) -> Path | Non
     for folder in folders:
         if (folder / CONFIDENCE_FILE).is_file():
             return folder / CONFIDENCE_FILE
+    return None
+
+
+def find_edge_weights(weights_dir: str | Path | None = None) -> Path | None:
+    """The edge-reliability network's numpy weights, found as :func:`find_confidence_weights` finds its."""
+    folders = [Path(weights_dir)] if weights_dir else [f for _, f in weights_search_path()]
+    for folder in folders:
+        if (folder / EDGES_FILE).is_file():
+            return folder / EDGES_FILE
     return None
 
 

@@ -145,6 +145,10 @@ def build_view_graph(
             left_out[k] = "no box matched with any other image"
         elif all(g.status == "few_boxes" for g in mine):
             left_out[k] = f"too few matched boxes with every other image (best: {best_boxes})"
+        elif any(g.status == "unreliable" for g in mine):  # stages.edge_reliability.UNRELIABLE
+            n_unrel = sum(1 for g in mine if g.status == "unreliable")
+            left_out[k] = (f"its pairs that could hold it were judged unreliable ({n_unrel} by the edge-reliability network; "
+                           f"best inliers {best_inl}; --set networks.edges=off keeps them)")
         else:
             left_out[k] = f"no pair with enough 5-point inliers (best: {best_inl})"
     return ViewGraph(edges=edges, components=comps, weak_edges=weak_edges, attach_edges=attach_edges, left_out=left_out)
@@ -185,5 +189,6 @@ def edge_arrays(
     idx = np.array([(local[i], local[j]) for i, j in sel], dtype=np.int64).reshape(-1, 2)
     R = np.array([pairs[e].cam2_from_cam1.R for e in sel]).reshape(-1, 3, 3)
     t = np.array([pairs[e].cam2_from_cam1.t for e in sel]).reshape(-1, 3)
-    w = np.array([pairs[e].num_inliers for e in sel], dtype=np.float64)
+    # the inlier count, times the edge-reliability network's probability where it judged the pair
+    w = np.array([pairs[e].num_inliers * (1.0 if pairs[e].reliability is None else pairs[e].reliability) for e in sel], dtype=np.float64)
     return idx, R, t, w
