@@ -25,6 +25,7 @@ from prago_cli.io.boxes import load_boxes
 from prago_cli.io.cameras import resolve_cameras
 from prago_cli.io.images import check_image_file, list_images
 from prago_cli.networks.guard import check_refined, choose_rotations, consult_decision, resolve_networks, skip_networks
+from prago_cli.networks.weights import CONFIDENCE_FILE, EDGES_FILE
 from prago_cli.stages.edge_reliability import judge_pairs
 from prago_cli.stages.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
 from prago_cli.stages.confidence import (CONFIDENCE_WARN_BELOW, SUPPORT_COLUMNS, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params,
@@ -361,20 +362,22 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
 class _NumpyWeights:
     """A numpy network's weights: found when the run starts (``on`` without them is an error, exit code 6, before
     any work), read when first needed. Under ``auto`` a run without weights, or with an unreadable file (a note in
-    ``notes``), goes without the network; ``off`` never looks."""
+    ``notes``), goes without the network; ``off`` never looks. Subclasses name the network, its file and loader."""
 
     what = ""  # the network's name in messages
     without = ""  # what a run without it lacks
+    file_name = ""
 
-    def __init__(self, mode: str, path: Path | None, file_name: str):
+    def __init__(self, mode: str, weights_dir: str | None):
         from prago_cli.errors import WeightsError
+        from prago_cli.networks.weights import find_numpy_weights
 
         self.params = None
         self.notes: list[str] = []
         self.strict = mode == "on"
-        self.path = None if mode == "off" else path
+        self.path = None if mode == "off" else find_numpy_weights(self.file_name, weights_dir)
         if self.path is None and self.strict:
-            raise WeightsError(f"no {self.what} weights ({file_name}) in the weights folders; prago info lists them")
+            raise WeightsError(f"no {self.what} weights ({self.file_name}) in the weights folders; prago info lists them")
 
     def _load(self, path: Path):
         raise NotImplementedError
@@ -396,14 +399,10 @@ class _NumpyWeights:
 class ConfidenceWeights(_NumpyWeights):
     """The per-camera confidence's weights (``networks.confidence``)."""
 
-    what = "confidence"
-    without = "no per-camera confidence"
+    what, without, file_name = "confidence", "no per-camera confidence", CONFIDENCE_FILE
 
     def __init__(self, cfg: RunConfig):
-        from prago_cli.networks.weights import CONFIDENCE_FILE, find_confidence_weights
-
-        mode = cfg.networks.confidence
-        super().__init__(mode, None if mode == "off" else find_confidence_weights(cfg.networks.weights_dir), CONFIDENCE_FILE)
+        super().__init__(cfg.networks.confidence, cfg.networks.weights_dir)
 
     def _load(self, path: Path) -> ConfidenceParams:
         return load_params(path)
@@ -412,14 +411,10 @@ class ConfidenceWeights(_NumpyWeights):
 class EdgeWeights(_NumpyWeights):
     """The edge-reliability network's weights (``networks.edges``)."""
 
-    what = "edge-reliability"
-    without = "every estimated pair kept"
+    what, without, file_name = "edge-reliability", "every estimated pair kept", EDGES_FILE
 
     def __init__(self, cfg: RunConfig):
-        from prago_cli.networks.weights import EDGES_FILE, find_edge_weights
-
-        mode = cfg.networks.edges
-        super().__init__(mode, None if mode == "off" else find_edge_weights(cfg.networks.weights_dir), EDGES_FILE)
+        super().__init__(cfg.networks.edges, cfg.networks.weights_dir)
 
     def _load(self, path: Path):
         from prago_cli.stages.edge_reliability import load_params as load_edge_params

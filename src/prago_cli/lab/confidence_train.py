@@ -375,6 +375,13 @@ def metrics_table(rows: dict[str, dict]) -> list[str]:
     return out
 
 
+def real_data_terms(graphs_file: str, counts: str, scenes: list[str]) -> str:
+    """The cards' sentence on the training data and its terms."""
+    return (f"Trained on `{graphs_file}`: {counts}, from the real_train scenes {', '.join(scenes)} of `../shared/data/real_train` "
+            "(research and non-commercial terms: **these weights were trained on non-commercial data** and inherit its terms; "
+            "the data is not in this repository).")
+
+
 def card(info: dict) -> str:
     """The weights card (markdown) of an export's ``confidence_v1.json``."""
     d = info["data"]
@@ -382,9 +389,7 @@ def card(info: dict) -> str:
              "P(rotation error < 5 deg) for every registered image of `prago run`, a message-passing network over the view",
              "graph (`prago_cli.stages.confidence`; numpy at run time, `confidence_v1.pt` is the TorchScript reference).", "",
              "## Data and terms", "",
-             f"Trained on `{d['graphs_file']}`: {d['num_models']} models, {d['num_cameras']} cameras, from the real_train scenes "
-             f"{', '.join(d['scenes'])} of `../shared/data/real_train` (research and non-commercial terms: **these weights were trained "
-             "on non-commercial data** and inherit its terms; the data is not in this repository).", "",
+             real_data_terms(d["graphs_file"], f"{d['num_models']} models, {d['num_cameras']} cameras", d["scenes"]), "",
              "## Reproduce", "", "```bash", *info.get("commands", ["prago train-confidence GRAPHS -o weights --dev DEV"]), "```", "",
              "## Config", "", "```json", json.dumps(info["config"], indent=1), "```", ""]
     if "leave_one_scene_out" in info:

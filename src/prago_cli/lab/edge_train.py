@@ -196,7 +196,8 @@ def leave_one_scene_out(samples: list[PairSamples], cfg: EdgeTrainConfig, log=No
 
 
 def metrics(scores: np.ndarray, labels: np.ndarray, threshold: float) -> dict:
-    """AUROC and, at ``threshold``, the share of pairs dropped, of the dropped that are wrong, of the right that are dropped."""
+    """AUROC and, at ``threshold``, the share of pairs under it (key ``dropped``), of those the wrong share
+    (``dropped_wrong``), and of the right pairs the share under it (``right_dropped``)."""
     from prago_cli.evaluation import auroc
 
     s, y = np.asarray(scores, float), np.asarray(labels, float) > 0.5
@@ -264,8 +265,9 @@ def train_and_evaluate(graphs: Path, out_dir: Path, cfg: EdgeTrainConfig, dev_gr
     return info
 
 
-def _rows(rows: dict[str, dict]) -> list[str]:
-    out = ["| pairs of | pairs | right (< 5 deg) | AUROC | dropped | of the dropped, wrong | of the right, dropped |", "|---|---:|---:|---:|---:|---:|---:|"]
+def _rows(rows: dict[str, dict], threshold: float) -> list[str]:
+    out = [f"| pairs of | pairs | right (< 5 deg) | AUROC | under {threshold} | of those, wrong | of the right, under {threshold} |",
+           "|---|---:|---:|---:|---:|---:|---:|"]
     f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     for name, m in rows.items():
         out.append(f"| {name} | {m['num_pairs']} | {100.0 * m['num_right'] / max(m['num_pairs'], 1):.1f} % | {f(m['auroc'])} | "
@@ -275,23 +277,24 @@ def _rows(rows: dict[str, dict]) -> list[str]:
 
 def card(info: dict) -> str:
     """The weights card (markdown) of an export's ``edge_reliability_v1.json``."""
+    from prago_cli.lab.confidence_train import real_data_terms
+
     d = info["data"]
     lines = ["# Edge-reliability weights (edge_reliability_v1)", "",
              "P(relative rotation error < 5 deg) for every pair with a 5-point pose, from its support and the rotation triangles",
              "through it (`prago_cli.stages.edge_reliability`; numpy at run time, the `.pt` file is the TorchScript reference).",
-             f"`prago run` leaves out the pairs under {info['threshold']} (`networks.edge_threshold`).", "",
+             f"Under `--set networks.edges=auto` (off by default), `prago run` weighs the pairs under {info['threshold']} "
+             "(`networks.edge_threshold`) by their probability in the rotation averaging (see `docs/networks.md`).", "",
              "## Data and terms", "",
-             f"Trained on `{d['graphs_file']}`: {d['num_graphs']} graphs, {d['num_pairs']} pairs, from the real_train scenes "
-             f"{', '.join(d['scenes'])} of `../shared/data/real_train` (research and non-commercial terms: **these weights were trained "
-             "on non-commercial data** and inherit its terms; the data is not in this repository).", "",
+             real_data_terms(d["graphs_file"], f"{d['num_graphs']} graphs, {d['num_pairs']} pairs", d["scenes"]), "",
              "## Reproduce", "", "```bash", *info.get("commands", ["prago train-edges GRAPHS -o weights"]), "```", "",
              "## Config", "", "```json", json.dumps(info["config"], indent=1), "```", ""]
     if "leave_one_scene_out" in info:
         lo = info["leave_one_scene_out"]
         lines += [f"## Leave-one-scene-out (each scene scored by an ensemble trained on the other groups; threshold {info['threshold']})", "",
-                  *_rows({**{f"{k} (held out)": v for k, v in lo["per_scene"].items()}, "pooled": lo["pooled"]}), ""]
+                  *_rows({**{f"{k} (held out)": v for k, v in lo["per_scene"].items()}, "pooled": lo["pooled"]}, info["threshold"]), ""]
     if "dev_graphs" in info:
-        lines += ["## Dev sets (never trained on)", "", *_rows(info["dev_graphs"]["per_scene"]), ""]
+        lines += ["## Dev sets (never trained on; graphs of their subsets.json, SIFT-only runs)", "", *_rows(info["dev_graphs"]["per_scene"], info["threshold"]), ""]
     lines += ["## Files", "", *[f"- `{k}`: sha256 `{v}`" for k, v in info["sha256"].items()],
               f"- golden output (`golden_inputs`): {info['golden_output']}", ""]
     return "\n".join(lines)

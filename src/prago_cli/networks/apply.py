@@ -42,7 +42,7 @@ class NetworksConfig:
     # that would join parts which the pairs at edge_threshold or more leave apart is left out
     # (stages.edge_reliability.drop_unreliable; 0 leaves every pair in). Off by default: measured on real_train
     # leave-one-scene-out (docs/networks.md), the weights lower the mean rotation error by 3 % but move the TUM
-    # dev median 0.602 -> 0.605 deg; cutting bridges at 0.1 leaves 80 % of the cameras registered, and prago eval
+    # dev median 0.6023 -> 0.6045 deg; cutting bridges at 0.1 leaves 80 % of the cameras registered, and prago eval
     # counts the rest as failures.
     edges: NetworkUse = NetworkUse.OFF
     edge_threshold: float = 0.5

@@ -69,23 +69,19 @@ CONFIDENCE_FILE = "confidence_v1.npz"
 EDGES_FILE = "edge_reliability_v1.npz"
 
 
+def find_numpy_weights(file_name: str, weights_dir: str | Path | None = None) -> Path | None:
+    """A numpy network's weights file: in ``weights_dir`` if given, else the first folder of
+    :func:`weights_search_path` that holds it; None when there is none."""
+    folders = [Path(weights_dir)] if weights_dir else [f for _, f in weights_search_path()]
+    for folder in folders:
+        if (folder / file_name).is_file():
+            return folder / file_name
+    return None
+
+
 def find_confidence_weights(weights_dir: str | Path | None = None) -> Path | None:
-    """The confidence network's numpy weights: in ``weights_dir`` if given, else the first folder of
-    :func:`weights_search_path` that holds them; None when there are none."""
-    folders = [Path(weights_dir)] if weights_dir else [f for _, f in weights_search_path()]
-    for folder in folders:
-        if (folder / CONFIDENCE_FILE).is_file():
-            return folder / CONFIDENCE_FILE
-    return None
-
-
-def find_edge_weights(weights_dir: str | Path | None = None) -> Path | None:
-    """The edge-reliability network's numpy weights, found as :func:`find_confidence_weights` finds its."""
-    folders = [Path(weights_dir)] if weights_dir else [f for _, f in weights_search_path()]
-    for folder in folders:
-        if (folder / EDGES_FILE).is_file():
-            return folder / EDGES_FILE
-    return None
+    """The confidence network's numpy weights (:func:`find_numpy_weights`)."""
+    return find_numpy_weights(CONFIDENCE_FILE, weights_dir)
 
 
 def default_weights_dir() -> Path | None:
