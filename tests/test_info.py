@@ -163,3 +163,19 @@ def test_info_reports_the_confidence_weights():
 
     c = confidence_weights()
     assert c["ok"] and c["file"].endswith("confidence_v1.npz") and len(c["sha256"]) == 64
+
+
+def test_info_reports_the_edge_reliability_weights(tmp_path, monkeypatch):
+    import shutil
+
+    from prago_cli.info import edge_weights
+
+    e = edge_weights()
+    assert e["ok"] and e["file"].endswith("edge_reliability_v1.npz") and len(e["sha256"]) == 64
+    weights = Path(e["file"]).parent
+    for name in ("edge_reliability_v1.npz", "edge_reliability_v1.json"):
+        shutil.copy(weights / name, tmp_path / name)
+    (tmp_path / "edge_reliability_v1.npz").write_bytes((tmp_path / "edge_reliability_v1.npz").read_bytes() + b"x")
+    monkeypatch.setenv("PRAGO_WEIGHTS_DIR", str(tmp_path))
+    bad = edge_weights()
+    assert not bad["ok"] and "sha256 differs" in bad["problem"]

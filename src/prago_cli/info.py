@@ -41,6 +41,7 @@ def collect_info() -> dict[str, Any]:
         "versions": versions(),
         "weights": find_weights(),
         "confidence": confidence_weights(),
+        "edge_reliability": edge_weights(),
         "colmap": colmap_binary(),
         "threads": threads(),
     }
@@ -75,21 +76,31 @@ def find_weights() -> dict[str, Any]:
     return {**base, "status": "none found", "dir": None, "entries": [], "card": None}
 
 
-def confidence_weights() -> dict[str, Any]:
-    """The per-camera confidence's numpy weights that ``prago run`` would read: path, SHA-256 and whether it
-    equals the one recorded in ``confidence_v1.json`` beside it (None where there is none)."""
-    from prago_cli.networks.weights import find_confidence_weights, sha256
+def numpy_weights(file_name: str, record: str, missing: str) -> dict[str, Any]:
+    """A numpy network's weights that ``prago run`` would read: path, SHA-256 and whether it equals the one recorded
+    in ``record`` (the json beside it); ``missing`` says what a run lacks without them."""
+    from prago_cli.networks.weights import find_numpy_weights, sha256
 
-    path = find_confidence_weights()
+    path = find_numpy_weights(file_name)
     if path is None:
-        return {"file": None, "sha256": None, "ok": False, "problem": "none found (prago run writes no confidence)"}
+        return {"file": None, "sha256": None, "ok": False, "problem": f"none found ({missing})"}
     digest = sha256(path)
     try:
-        recorded = json.loads((path.parent / "confidence_v1.json").read_text())["sha256"][path.name]
+        recorded = json.loads((path.parent / record).read_text())["sha256"][path.name]
     except (OSError, ValueError, KeyError, TypeError):
-        return {"file": str(path), "sha256": digest, "ok": False, "problem": "no readable confidence_v1.json beside it"}
+        return {"file": str(path), "sha256": digest, "ok": False, "problem": f"no readable {record} beside it"}
     ok = digest == recorded
-    return {"file": str(path), "sha256": digest, "ok": ok, "problem": None if ok else "sha256 differs from confidence_v1.json"}
+    return {"file": str(path), "sha256": digest, "ok": ok, "problem": None if ok else f"sha256 differs from {record}"}
+
+
+def confidence_weights() -> dict[str, Any]:
+    """The per-camera confidence's numpy weights (:func:`numpy_weights`)."""
+    return numpy_weights("confidence_v1.npz", "confidence_v1.json", "prago run writes no confidence")
+
+
+def edge_weights() -> dict[str, Any]:
+    """The edge-reliability network's numpy weights (:func:`numpy_weights`; used under ``networks.edges``)."""
+    return numpy_weights("edge_reliability_v1.npz", "edge_reliability_v1.json", "networks.edges=auto judges no pair")
 
 
 def _check_manifest(origin: str, folder: Path, manifest_path: Path) -> dict[str, Any]:

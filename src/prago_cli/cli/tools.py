@@ -187,10 +187,11 @@ def _render_info(info: dict, show_card: bool) -> None:
                 stdout.print(f"  training card: {w['card']['file']} (--card prints it)", soft_wrap=True)
         else:
             stdout.print("  training card: none (no CARD.md or README.md beside the manifest)")
-    cw = info.get("confidence")
-    if cw is not None:
-        mark = "ok" if cw["ok"] else cw["problem"]
-        stdout.print(f"confidence: {cw['file'] or '-'} sha256 {cw['sha256'] or '-'} ({mark})", soft_wrap=True)
+    for key, label in (("confidence", "confidence"), ("edge_reliability", "edge reliability (networks.edges, off by default)")):
+        cw = info.get(key)
+        if cw is not None:
+            mark = "ok" if cw["ok"] else cw["problem"]
+            stdout.print(f"{label}: {cw['file'] or '-'} sha256 {cw['sha256'] or '-'} ({mark})", soft_wrap=True)
     c = info["colmap"]
     if c["path"] is None:
         stdout.print("colmap: not on PATH (optional: colmap bundle_adjuster refines prago's output)")
