@@ -98,3 +98,12 @@ def test_the_edge_reliability_network_is_off_by_default_and_weighs_pairs_when_on
     assert sorted(on.models[0].image_ids) == list(range(8)) and "edge_reliability" in on.timings
     with pytest.raises(Exception, match="edge_bridge_threshold"):
         RunConfig().replace(networks={"edge_bridge_threshold": 0.9})  # above edge_threshold
+
+
+def test_edges_on_without_weights_is_an_error_before_any_work(tmp_path):
+    from prago_cli.errors import WeightsError
+
+    cfg = RunConfig(seed=0).replace(networks={"edges": "on", "refine": "off", "confidence": "off", "weights_dir": str(tmp_path)},
+                                    rotation={"method": "irls"})
+    with pytest.raises(WeightsError, match="no edge-reliability weights"):
+        prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", cfg)

@@ -175,3 +175,10 @@ def test_pairs_between_parts_does_not_trust_a_weak_single_link():
     # 2-3 stops being a bridge once a second link (1-4) checks it
     pairs[(1, 4)] = _pair(1, 4, 40)
     assert pairs_between_parts(7, pairs, cfg, bridge_min_inliers=60) == []
+
+
+def test_an_image_whose_pairs_were_judged_unreliable_says_so():
+    pairs = _pairs(_pair(0, 1, 200), _pair(1, 2, 150), _pair(0, 2, 120), _pair(2, 3, 40, status="unreliable"), _pair(1, 3, 30, status="unreliable"))
+    g = build_view_graph(4, pairs)
+    assert g.components == [[0, 1, 2]]
+    assert g.left_out[3].startswith("its pairs that could hold it were judged unreliable (2 by the edge-reliability network; best inliers 40")
