@@ -15,7 +15,9 @@ three ways from the cached evidence:
 
 Each graph is scored as ``prago eval`` scores a run's ``sparse/0``: the largest model, its images' rotation errors
 after the best global rotation, the other images unregistered and counted at 180 deg in the mean. Also: the mean
-over the registered images only, the share of all cameras registered and under 5 deg, and graphs under 5 deg.
+over the registered images only, the share of all cameras registered and under 5 deg, graphs under 5 deg, and how
+many graphs each variant changed against the classical runs (an image registered differently or a rotation error
+moved by more than 0.1 deg), for the better and for the worse (prago eval's mean).
 """
 
 from __future__ import annotations
@@ -42,16 +44,26 @@ def score(rot_err: list, model: list) -> dict:
     e = [x if m == big and x is not None else None for x, m in zip(rot_err, model)]
     reg = [x for x in e if x is not None]
     return {"mean180": float(np.mean([180.0 if x is None else x for x in e])), "mean_registered": float(np.mean(reg)) if reg else None,
-            "registered": len(reg), "under_5": sum(x < 5.0 for x in reg), "cameras": len(e)}
+            "registered": len(reg), "under_5": sum(x < 5.0 for x in reg), "cameras": len(e), "errors": e}
 
 
-def summary(rows: list[dict]) -> dict:
+def changed(a: dict, b: dict, tol_deg: float = 0.1) -> int:
+    """0 when the two runs of a graph agree (the same images registered, every rotation error within ``tol_deg``),
+    else -1 when ``b`` scores better than ``a`` (prago eval's mean), +1 when worse or equal."""
+    same = all((x is None) == (y is None) and (x is None or abs(x - y) <= tol_deg) for x, y in zip(a["errors"], b["errors"]))
+    return 0 if same else (-1 if b["mean180"] < a["mean180"] else 1)
+
+
+def summary(rows: list[dict], base: list[dict] | None = None) -> dict:
     m = [r["mean180"] for r in rows]
     regm = [r["mean_registered"] for r in rows if r["mean_registered"] is not None]
     cams = sum(r["cameras"] for r in rows)
     return {"graphs": len(rows), "mean": float(np.mean(m)), "median": float(statistics.median(m)), "graphs_under_5": sum(x < 5.0 for x in m),
             "mean_registered_only": float(np.mean(regm)) if regm else None, "registered": sum(r["registered"] for r in rows) / cams,
-            "cameras_under_5": sum(r["under_5"] for r in rows) / cams}
+            "cameras_under_5": sum(r["under_5"] for r in rows) / cams,
+            # against the classical runs: graphs whose poses differ by more than 0.1 deg, and of those better / worse
+            **({"changed": sum(changed(a, b) != 0 for a, b in zip(base, rows)), "better": sum(changed(a, b) < 0 for a, b in zip(base, rows)),
+                "worse": sum(changed(a, b) > 0 for a, b in zip(base, rows))} if base is not None else {})}
 
 
 def main() -> int:
@@ -89,8 +101,8 @@ def main() -> int:
     rcfg0 = GraphsConfig().run_config()
     out: dict = {"config": dataclasses.asdict(cfg), "threshold": threshold, "bridge": args.bridge, "per_scene": {}}
     pooled: dict[str, list] = {v: [] for v in VARIANTS}
-    print("| scene | pairs | AUROC | variant | graphs | mean (deg) | median | graphs < 5 deg | mean of registered | registered | cameras < 5 deg |")
-    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("| scene | pairs | AUROC | variant | graphs | mean (deg) | median | graphs < 5 deg | mean of registered | registered | cameras < 5 deg | changed (better / worse) |")
+    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for grp, (test_s, net) in folds.items():
         params = ReliabilityParams(export_arrays(net))
         p = predict_samples(net, test_s)
@@ -111,17 +123,18 @@ def main() -> int:
                     rc = rcfg0.replace(networks=net_cfg)
                     r = run_subset(ev, gt, rc, None if v == "classical" else params)
                     rows[v].append(score(r["rot_err_deg"], r["model"]))
-            out["per_scene"][scene_name] = {"pairs": int(sel.sum()), "auroc": au, **{v: summary(rows[v]) for v in VARIANTS}}
+            out["per_scene"][scene_name] = {"pairs": int(sel.sum()), "auroc": au, **{v: summary(rows[v], rows["classical"]) for v in VARIANTS}}
             for v in VARIANTS:
                 pooled[v] += rows[v]
                 s = out["per_scene"][scene_name][v]
                 print(f"| {scene_name} | {int(sel.sum())} | {au:.3f} | {v} | {s['graphs']} | {s['mean']:.2f} | {s['median']:.3f} | {s['graphs_under_5']} | "
-                      f"{s['mean_registered_only']:.2f} | {100 * s['registered']:.1f} % | {100 * s['cameras_under_5']:.1f} % |", flush=True)
-    out["pooled"] = {v: summary(pooled[v]) for v in VARIANTS}
+                      f"{s['mean_registered_only']:.2f} | {100 * s['registered']:.1f} % | {100 * s['cameras_under_5']:.1f} % | "
+                      f"{s['changed']} ({s['better']} / {s['worse']}) |", flush=True)
+    out["pooled"] = {v: summary(pooled[v], pooled["classical"]) for v in VARIANTS}
     for v in VARIANTS:
         s = out["pooled"][v]
         print(f"| pooled | | | {v} | {s['graphs']} | {s['mean']:.2f} | {s['median']:.3f} | {s['graphs_under_5']} | {s['mean_registered_only']:.2f} | "
-              f"{100 * s['registered']:.1f} % | {100 * s['cameras_under_5']:.1f} % |")
+              f"{100 * s['registered']:.1f} % | {100 * s['cameras_under_5']:.1f} % | {s['changed']} ({s['better']} / {s['worse']}) |")
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     return 0
