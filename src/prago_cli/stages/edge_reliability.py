@@ -8,10 +8,13 @@ among those pairs (smallest cycle error, how many agree within :data:`CONSISTENT
 
 The model (:class:`ReliabilityParams`, :func:`predict`) is a small perceptron ensemble trained by
 ``prago train-edges`` (:mod:`prago_cli.lab.edge_train`) on real graphs, evaluated here in numpy (no torch).
-:func:`drop_unreliable` marks the pairs under a threshold ``unreliable`` so that the view graph and the
-averaging leave them out.
+:func:`judge_pairs`, the stage, sets each judged pair's ``reliability`` (the rotation averaging multiplies its
+inlier weight by it) and, through :func:`drop_unreliable`, marks the unreliable bridges between reliable parts
+``unreliable`` so that the view graph and the averaging leave them out. ``prago run`` runs it under
+``networks.edges`` (off by default; docs/networks.md says why).
 
-Entry points: :func:`pair_features`, :func:`predict`, :func:`drop_unreliable`, :func:`load_params`.
+Entry points: :func:`judge_pairs`, :func:`pair_features`, :func:`features_from_arrays`, :func:`predict`,
+:func:`drop_unreliable`, :func:`load_params`.
 """
 
 from __future__ import annotations
