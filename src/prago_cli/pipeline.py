@@ -316,8 +316,7 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
     edge_report = None
     if edge_weights.get() is not None:
         with timer.stage("edge_reliability"):
-            ev.pairs, edge_report = judge_pairs(len(images), ev.pairs, edge_weights.params, cfg.networks.edge_threshold, cfg.networks.edge_bridge_threshold,
-                                                cfg.networks.edge_weight_floor)
+            ev.pairs, edge_report = judge_edges(len(images), ev.pairs, edge_weights.params, cfg)
         edge_report["dropped"] = [{"image1": images[i].name, "image2": images[j].name, "probability": p} for i, j, p in edge_report["dropped"]]
     warnings += edge_weights.notes
     with timer.stage("view_graph"):
@@ -357,6 +356,13 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
         warnings += loader.handle.notes  # e.g. the worker process failed and the networks ran here instead
     return RunResult(images=images, cameras=cameras, features=ev.features, pairs=ev.pairs, models=models, left_out=left_out,
                      stats=counts, timings=timer.timings, config=cfg.to_dict(), warnings=warnings)
+
+
+def judge_edges(n: int, pairs: dict, params, cfg: RunConfig) -> tuple[dict, dict]:
+    """:func:`~prago_cli.stages.edge_reliability.judge_pairs` with the run's ``networks.edge_*`` settings (``prago run``
+    and ``prago graphs``' runs both call it)."""
+    net = cfg.networks
+    return judge_pairs(n, pairs, params, net.edge_threshold, net.edge_bridge_threshold, net.edge_weight_floor)
 
 
 class _NumpyWeights:

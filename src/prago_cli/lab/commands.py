@@ -120,15 +120,30 @@ def graphs_cmd(scenes, output, boxes_dir, subsets, size, num_graphs, scene_count
     click.echo(json.dumps({"output": str(output), "graphs": report.counts, "scenes": report.per_scene}, indent=1))
 
 
-@click.command("train-confidence", context_settings=CONTEXT_SETTINGS)
-@click.argument("graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False))
-@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Folder for confidence_v1.{pt,npz,json}.")
-@click.option("--dev", "dev_graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
-              help="Graphs of scenes never trained on (prago graphs --subsets on the dev sets): metrics only.")
-@click.option("--config", "config_path", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
-              help="JSON ConfidenceTrainConfig fields, plus \"commands\" for the card (the shipped one: weights/confidence_config.json).")
-@click.option("--no-loso", is_flag=True, help="Skip the leave-one-scene-out folds (the final model only).")
-@click.option("-q", "--quiet", is_flag=True)
+def _training_command(name: str, files: str, config_help: str):
+    """The options ``train-confidence`` and ``train-edges`` share: the graphs file, ``-o``, ``--dev``, ``--config``,
+    ``--no-loso``, ``-q``."""
+    def wrap(fn):
+        for option in reversed([
+            click.argument("graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False)),
+            click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help=f"Folder for {files}."),
+            click.option("--dev", "dev_graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
+                         help="Graphs of scenes never trained on (prago graphs --subsets on the dev sets): metrics only."),
+            click.option("--config", "config_path", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None, help=config_help),
+            click.option("--no-loso", is_flag=True, help="Skip the leave-one-scene-out folds (the final model only)."),
+            click.option("-q", "--quiet", is_flag=True),
+        ]):
+            fn = option(fn)
+        return click.command(name, context_settings=CONTEXT_SETTINGS)(fn)
+    return wrap
+
+
+def _train_log(quiet: bool):
+    return (lambda m: None) if quiet else (lambda m: _console().print(m, markup=False))
+
+
+@_training_command("train-confidence", "confidence_v1.{pt,npz,json}",
+                   "JSON ConfidenceTrainConfig fields, plus \"commands\" for the card (the shipped one: weights/confidence_config.json).")
 def train_confidence_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet) -> None:
     """Train the per-camera confidence on real graphs (prago graphs), leave-one-scene-out metrics, export."""
     try:
@@ -137,31 +152,22 @@ def train_confidence_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet
         raw = json.loads(Path(config_path).read_text()) if config_path else {}
         commands = raw.pop("commands", [])  # how the graphs and these weights were made (for the card)
         cfg = ConfidenceTrainConfig(**raw)
-        log = (lambda m: None) if quiet else (lambda m: _console().print(m, markup=False))
-        info = train_and_evaluate(graphs, output, cfg, dev_graphs, loso=not no_loso, log=log, commands=commands)
+        info = train_and_evaluate(graphs, output, cfg, dev_graphs, loso=not no_loso, log=_train_log(quiet), commands=commands)
     except Exception as err:  # noqa: BLE001
         fail(err)
         return
     click.echo(json.dumps(info, indent=1))
 
 
-@click.command("train-edges", context_settings=CONTEXT_SETTINGS)
-@click.argument("graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False))
-@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Folder for edge_reliability_v1.{pt,npz,json} and EDGES.md.")
-@click.option("--dev", "dev_graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
-              help="Graphs of scenes never trained on (prago graphs --subsets on the dev sets): metrics only.")
-@click.option("--config", "config_path", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
-              help="JSON EdgeTrainConfig fields, \"threshold\" and \"commands\" for the card (the shipped one: weights/edges_config.json).")
-@click.option("--no-loso", is_flag=True, help="Skip the leave-one-scene-out folds (the final model only).")
-@click.option("-q", "--quiet", is_flag=True)
+@_training_command("train-edges", "edge_reliability_v1.{pt,npz,json} and EDGES.md",
+                   "JSON EdgeTrainConfig fields, \"threshold\" and \"commands\" for the card (the shipped one: weights/edges_config.json).")
 def train_edges_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet) -> None:
     """Train the edge-reliability network on real graphs (prago graphs), leave-one-scene-out metrics, export."""
     try:
         from prago_cli.lab.edge_train import config_from_json, train_and_evaluate
 
         cfg, commands, threshold = config_from_json(json.loads(Path(config_path).read_text()) if config_path else {})
-        log = (lambda m: None) if quiet else (lambda m: _console().print(m, markup=False))
-        info = train_and_evaluate(graphs, output, cfg, dev_graphs, threshold=threshold, loso=not no_loso, log=log, commands=commands)
+        info = train_and_evaluate(graphs, output, cfg, dev_graphs, threshold=threshold, loso=not no_loso, log=_train_log(quiet), commands=commands)
     except Exception as err:  # noqa: BLE001
         fail(err)
         return

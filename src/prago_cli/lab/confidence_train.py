@@ -375,23 +375,30 @@ def metrics_table(rows: dict[str, dict]) -> list[str]:
     return out
 
 
-def real_data_terms(graphs_file: str, counts: str, scenes: list[str]) -> str:
-    """The cards' sentence on the training data and its terms."""
-    return (f"Trained on `{graphs_file}`: {counts}, from the real_train scenes {', '.join(scenes)} of `../shared/data/real_train` "
-            "(research and non-commercial terms: **these weights were trained on non-commercial data** and inherit its terms; "
-            "the data is not in this repository).")
+def card_head(title: str, intro: list[str], info: dict, counts: str, default_command: str) -> list[str]:
+    """The cards' first sections: title and intro, the training data and its terms, the commands, the config."""
+    d = info["data"]
+    terms = (f"Trained on `{d['graphs_file']}`: {counts}, from the real_train scenes {', '.join(d['scenes'])} of `../shared/data/real_train` "
+             "(research and non-commercial terms: **these weights were trained on non-commercial data** and inherit its terms; "
+             "the data is not in this repository).")
+    return [f"# {title}", "", *intro, "", "## Data and terms", "", terms, "",
+            "## Reproduce", "", "```bash", *info.get("commands", [default_command]), "```", "",
+            "## Config", "", "```json", json.dumps(info["config"], indent=1), "```", ""]
+
+
+def card_files(info: dict) -> list[str]:
+    """The cards' last section: the weights' sha256 and golden output."""
+    return ["## Files", "", *[f"- `{k}`: sha256 `{v}`" for k, v in info["sha256"].items()],
+            f"- golden output (`golden_inputs`): {info['golden_output']}", ""]
 
 
 def card(info: dict) -> str:
     """The weights card (markdown) of an export's ``confidence_v1.json``."""
     d = info["data"]
-    lines = ["# Per-camera confidence weights (confidence_v1)", "",
-             "P(rotation error < 5 deg) for every registered image of `prago run`, a message-passing network over the view",
-             "graph (`prago_cli.stages.confidence`; numpy at run time, `confidence_v1.pt` is the TorchScript reference).", "",
-             "## Data and terms", "",
-             real_data_terms(d["graphs_file"], f"{d['num_models']} models, {d['num_cameras']} cameras", d["scenes"]), "",
-             "## Reproduce", "", "```bash", *info.get("commands", ["prago train-confidence GRAPHS -o weights --dev DEV"]), "```", "",
-             "## Config", "", "```json", json.dumps(info["config"], indent=1), "```", ""]
+    lines = card_head("Per-camera confidence weights (confidence_v1)",
+                      ["P(rotation error < 5 deg) for every registered image of `prago run`, a message-passing network over the view",
+                       "graph (`prago_cli.stages.confidence`; numpy at run time, `confidence_v1.pt` is the TorchScript reference)."],
+                      info, f"{d['num_models']} models, {d['num_cameras']} cameras", "prago train-confidence GRAPHS -o weights --dev DEV")
     if "leave_one_scene_out" in info:
         lo = info["leave_one_scene_out"]
         lines += ["## Leave-one-scene-out (each group scored by a model trained on the others)", "",
@@ -403,8 +410,7 @@ def card(info: dict) -> str:
         dv = info["dev_graphs"]
         lines += ["## Dev sets (never trained on; graphs of their subsets.json, SIFT-only runs)", "",
                   *metrics_table({**dv["per_scene"], "pooled": dv["pooled"]}), ""]
-    lines += ["## Files", "", *[f"- `{k}`: sha256 `{v}`" for k, v in info["sha256"].items()],
-              f"- golden output (`golden_inputs`): {info['golden_output']}", ""]
+    lines += card_files(info)
     return "\n".join(lines)
 
 

@@ -277,26 +277,22 @@ def _rows(rows: dict[str, dict], threshold: float) -> list[str]:
 
 def card(info: dict) -> str:
     """The weights card (markdown) of an export's ``edge_reliability_v1.json``."""
-    from prago_cli.lab.confidence_train import real_data_terms
+    from prago_cli.lab.confidence_train import card_files, card_head
 
     d = info["data"]
-    lines = ["# Edge-reliability weights (edge_reliability_v1)", "",
-             "P(relative rotation error < 5 deg) for every pair with a 5-point pose, from its support and the rotation triangles",
-             "through it (`prago_cli.stages.edge_reliability`; numpy at run time, the `.pt` file is the TorchScript reference).",
-             f"Under `--set networks.edges=auto` (off by default), `prago run` weighs the pairs under {info['threshold']} "
-             "(`networks.edge_threshold`) by their probability in the rotation averaging (see `docs/networks.md`).", "",
-             "## Data and terms", "",
-             real_data_terms(d["graphs_file"], f"{d['num_graphs']} graphs, {d['num_pairs']} pairs", d["scenes"]), "",
-             "## Reproduce", "", "```bash", *info.get("commands", ["prago train-edges GRAPHS -o weights"]), "```", "",
-             "## Config", "", "```json", json.dumps(info["config"], indent=1), "```", ""]
+    lines = card_head("Edge-reliability weights (edge_reliability_v1)",
+                      ["P(relative rotation error < 5 deg) for every pair with a 5-point pose, from its support and the rotation triangles",
+                       "through it (`prago_cli.stages.edge_reliability`; numpy at run time, the `.pt` file is the TorchScript reference).",
+                       f"Under `--set networks.edges=auto` (off by default), `prago run` weighs the pairs under {info['threshold']} "
+                       "(`networks.edge_threshold`) by their probability in the rotation averaging (see `docs/networks.md`)."],
+                      info, f"{d['num_graphs']} graphs, {d['num_pairs']} pairs", "prago train-edges GRAPHS -o weights")
     if "leave_one_scene_out" in info:
         lo = info["leave_one_scene_out"]
         lines += [f"## Leave-one-scene-out (each scene scored by an ensemble trained on the other groups; threshold {info['threshold']})", "",
                   *_rows({**{f"{k} (held out)": v for k, v in lo["per_scene"].items()}, "pooled": lo["pooled"]}, info["threshold"]), ""]
     if "dev_graphs" in info:
         lines += ["## Dev sets (never trained on; graphs of their subsets.json, SIFT-only runs)", "", *_rows(info["dev_graphs"]["per_scene"], info["threshold"]), ""]
-    lines += ["## Files", "", *[f"- `{k}`: sha256 `{v}`" for k, v in info["sha256"].items()],
-              f"- golden output (`golden_inputs`): {info['golden_output']}", ""]
+    lines += card_files(info)
     return "\n".join(lines)
 
 

@@ -294,23 +294,19 @@ def _dump(path: Path, data: dict) -> None:
 def run_subset(ev: Evidence, gt: list[Rigid3], cfg: RunConfig, edge_params=None) -> dict:
     """``prago run``'s poses on one subset's evidence: per camera its model (or None), its rotation error
     (deg, after the model's best global rotation) and each model's confidence inputs. ``edge_params``
-    (:class:`~prago_cli.stages.edge_reliability.ReliabilityParams`) drops the pairs it judges unreliable first,
-    at ``cfg.networks.edge_threshold``, as ``prago run`` does; the result then says how many (``num_dropped``)."""
-    import dataclasses as _dc
-
+    (:class:`~prago_cli.stages.edge_reliability.ReliabilityParams`) judges the pairs first, with ``cfg``'s
+    ``networks.edge_*`` settings, as ``prago run`` does (averaging weights, unreliable bridges left out); the result
+    then says how many pairs were left out (``num_dropped``)."""
     from prago_cli.evaluation import _rotation_alignment
     from prago_cli.geometry.rotations import angle_between
-    from prago_cli.pipeline import _Timer, pose_component
+    from prago_cli.pipeline import _Timer, judge_edges, pose_component
     from prago_cli.stages.view_graph import build_view_graph
 
     n = len(ev.cameras)
     dropped = None
     if edge_params is not None:
-        from prago_cli.stages.edge_reliability import judge_pairs
-
-        pairs, rep = judge_pairs(n, ev.pairs, edge_params, cfg.networks.edge_threshold, cfg.networks.edge_bridge_threshold,
-                                                cfg.networks.edge_weight_floor)
-        ev, dropped = _dc.replace(ev, pairs=pairs), rep["num_dropped"]
+        pairs, rep = judge_edges(n, ev.pairs, edge_params, cfg)
+        ev, dropped = dataclasses.replace(ev, pairs=pairs), rep["num_dropped"]
     graph = build_view_graph(n, ev.pairs, cfg.view_graph, active=list(range(n)))
     model = [None] * n
     err = [None] * n
