@@ -11,7 +11,12 @@ three ways from the cached evidence:
 
 - ``classical``: without the network (what ``prago graphs`` recorded);
 - ``weights``: every judged pair under the threshold weighted by its probability in the rotation averaging;
-- ``cut``: the weights, and the bridges under ``--bridge`` left out (``networks.edge_bridge_threshold``).
+- ``cut``: the weights, and the bridges under ``--bridge`` left out (``networks.edge_bridge_threshold``);
+- with ``--alternatives`` (issue #17 item 2), also ``alternatives``: the weights, and each verified pair under the
+  threshold given candidate poses (``stages.two_view.alternative_poses``) with the network choosing among them
+  (``networks.edge_alternatives``, margin ``--margin``); and ``oracle``: no network, each verified pair whose rotation
+  is more than 5 deg off the ground truth given its best candidate where one is within 5 deg (what a perfect choice
+  among these candidates could reach).
 
 Each graph is scored as ``prago eval`` scores a run's ``sparse/0``: the largest model, its images' rotation errors
 after the best global rotation, the other images unregistered and counted at 180 deg in the mean. Also: the mean
@@ -35,6 +40,36 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, require_shared_data  # noqa: E402
 
 VARIANTS = ("classical", "weights", "cut")
+ALTERNATIVE_VARIANTS = ("alternatives", "oracle")
+
+
+def oracle_pairs(ev, gt, kinds: tuple[str, ...]) -> dict:
+    """``ev.pairs`` with each verified pair whose rotation is more than 5 deg off the ground truth ``gt`` (cam_from_world
+    per local image) replaced by its candidate (``alternative_poses``) nearest the truth, where that one is within 5 deg."""
+    from prago_cli.geometry.rotations import angle_between
+    from prago_cli.stages.two_view import alternative_poses
+
+    cfg = _rcfg()
+    out = dict(ev.pairs)
+    for (i, j), g in ev.pairs.items():
+        if g.status != "ok" or g.cam2_from_cam1 is None:
+            continue
+        R_true = gt[j].R @ gt[i].R.T
+        err = lambda c: float(np.degrees(angle_between(c.cam2_from_cam1.R[None], R_true[None])[0]))  # noqa: E731
+        if err(g) <= 5.0:
+            continue
+        alts = alternative_poses(g, ev.cameras[i], ev.cameras[j], ev.features[i], ev.features[j], ev.matches[(i, j)], ev.boxes[i], ev.boxes[j],
+                                 cfg.two_view, cfg.seed, kinds)
+        best = min((c for _, c in alts), key=err, default=None)
+        if best is not None and err(best) <= 5.0:
+            out[(i, j)] = best
+    return out
+
+
+def _rcfg():
+    from prago_cli.lab.real_graphs import GraphsConfig
+
+    return GraphsConfig().run_config()
 
 
 def score(rot_err: list, model: list) -> dict:
@@ -75,8 +110,12 @@ def main() -> int:
     ap.add_argument("--config", type=Path, default=ROOT / "weights" / "edges_config.json")
     ap.add_argument("--per-scene", type=int, default=40)
     ap.add_argument("--bridge", type=float, default=0.1)
+    ap.add_argument("--alternatives", action="store_true", help="also the alternatives and oracle variants (about 2x the time)")
+    ap.add_argument("--margin", type=float, default=0.2, help="networks.edge_alternatives_margin of the alternatives variant")
+    ap.add_argument("--kinds", default="in_boxes,loose,second", help="networks.edge_alternative_kinds of both variants")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
+    variants = VARIANTS + (ALTERNATIVE_VARIANTS if args.alternatives else ())
     require_shared_data(args.real_train)
     for p in (args.graphs, args.cache, args.boxes):
         if not p.exists():
@@ -100,7 +139,7 @@ def main() -> int:
         graphs_by_scene.setdefault(g.meta["scene"], []).append(g.meta["images"])
     rcfg0 = GraphsConfig().run_config()
     out: dict = {"config": dataclasses.asdict(cfg), "threshold": threshold, "bridge": args.bridge, "per_scene": {}}
-    pooled: dict[str, list] = {v: [] for v in VARIANTS}
+    pooled: dict[str, list] = {v: [] for v in variants}
     print("| scene | pairs | AUROC | variant | graphs | mean (deg) | median | graphs < 5 deg | mean of registered | registered | cameras < 5 deg | changed (better / worse) |")
     print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for grp, (test_s, net) in folds.items():
@@ -113,25 +152,30 @@ def main() -> int:
             scene = load_scene(args.real_train / scene_name, args.boxes / f"{scene_name}.json", None)
             cache = EvidenceCache.load_light(scene, rcfg0, args.cache)
             index = {im.name: k for k, im in enumerate(scene.images)}
-            rows: dict[str, list] = {v: [] for v in VARIANTS}
+            rows: dict[str, list] = {v: [] for v in variants}
             for names in graphs_by_scene[scene_name][: args.per_scene]:
                 subset = tuple(index[n] for n in names)
                 ev = cache.evidence(subset)
                 gt = [scene.cam_from_world[k] for k in subset]
-                for v in VARIANTS:
-                    net_cfg = {"edge_threshold": threshold, "edge_bridge_threshold": args.bridge if v == "cut" else 0.0}
+                for v in variants:
+                    net_cfg = {"edge_threshold": threshold, "edge_bridge_threshold": args.bridge if v == "cut" else 0.0,
+                               "edge_alternatives": v == "alternatives", "edge_alternatives_margin": args.margin,
+                               "edge_alternative_kinds": tuple(args.kinds.split(","))}
                     rc = rcfg0.replace(networks=net_cfg)
-                    r = run_subset(ev, gt, rc, None if v == "classical" else params)
+                    if v == "oracle":
+                        r = run_subset(dataclasses.replace(ev, pairs=oracle_pairs(ev, gt, tuple(args.kinds.split(",")))), gt, rc)
+                    else:
+                        r = run_subset(ev, gt, rc, None if v == "classical" else params)
                     rows[v].append(score(r["rot_err_deg"], r["model"]))
-            out["per_scene"][scene_name] = {"pairs": int(sel.sum()), "auroc": au, **{v: summary(rows[v], rows["classical"]) for v in VARIANTS}}
-            for v in VARIANTS:
+            out["per_scene"][scene_name] = {"pairs": int(sel.sum()), "auroc": au, **{v: summary(rows[v], rows["classical"]) for v in variants}}
+            for v in variants:
                 pooled[v] += rows[v]
                 s = out["per_scene"][scene_name][v]
                 print(f"| {scene_name} | {int(sel.sum())} | {au:.3f} | {v} | {s['graphs']} | {s['mean']:.2f} | {s['median']:.3f} | {s['graphs_under_5']} | "
                       f"{s['mean_registered_only']:.2f} | {100 * s['registered']:.1f} % | {100 * s['cameras_under_5']:.1f} % | "
                       f"{s['changed']} ({s['better']} / {s['worse']}) |", flush=True)
-    out["pooled"] = {v: summary(pooled[v], pooled["classical"]) for v in VARIANTS}
-    for v in VARIANTS:
+    out["pooled"] = {v: summary(pooled[v], pooled["classical"]) for v in variants}
+    for v in variants:
         s = out["pooled"][v]
         print(f"| pooled | | | {v} | {s['graphs']} | {s['mean']:.2f} | {s['median']:.3f} | {s['graphs_under_5']} | {s['mean_registered_only']:.2f} | "
               f"{100 * s['registered']:.1f} % | {100 * s['cameras_under_5']:.1f} % | {s['changed']} ({s['better']} / {s['worse']}) |")

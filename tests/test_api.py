@@ -100,6 +100,31 @@ def test_the_edge_reliability_network_is_off_by_default_and_weighs_pairs_when_on
         RunConfig().replace(networks={"edge_bridge_threshold": 0.9})  # above edge_threshold
 
 
+def test_alternative_poses_are_chosen_only_for_the_pairs_under_the_threshold():
+    """networks.edge_alternatives: the verified pairs the network puts under edge_threshold get candidate poses; the
+    report names each changed pair with its kind and probabilities (a probability above the pair's own by the margin)."""
+    cam = {"camera_model": "PINHOLE", "camera_params": (535.4, 539.2, 320.1, 247.6)}
+    # every verified pair of the example is above the default 0.5: a high threshold puts some under it
+    cfg = RunConfig(seed=0).replace(cameras=cam, networks={"edges": "on", "edge_threshold": 0.999, "edge_alternatives": True,
+                                                           "edge_alternatives_margin": 0.0})
+    res = prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", cfg).result
+    rep = res.stats["edge_reliability"]["alternatives"]
+    index = {im.name: k for k, im in enumerate(res.images)}
+    changed = set()
+    for c in rep["changed"]:
+        assert c["kind"] in ("in_boxes", "loose", "second") and c["after"] > c["before"] and c["before"] < 0.999
+        changed.add((index[c["image1"]], index[c["image2"]]))
+    # the pairs given candidates: those still under the threshold and unchanged, and the changed ones
+    under = {p for p, g in res.pairs.items() if g.status == "ok" and g.reliability is not None and g.reliability < 1.0}
+    assert rep["num_pairs"] == len(under - changed) + len(changed) > 0 and rep["num_judged"] <= rep["num_pairs"]
+    again = prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", cfg).result
+    assert again.stats["edge_reliability"]["alternatives"] == rep  # deterministic
+    assert "alternatives" not in prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json",
+                                               cfg.replace(networks={"edge_alternatives": False})).result.stats["edge_reliability"]
+    with pytest.raises(Exception, match="edge_alternatives_margin"):
+        RunConfig().replace(networks={"edge_alternatives_margin": 1.0})
+
+
 def test_edges_on_without_weights_is_an_error_before_any_work(tmp_path):
     from prago_cli.errors import WeightsError
 

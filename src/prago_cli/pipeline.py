@@ -26,7 +26,8 @@ from prago_cli.io.cameras import resolve_cameras
 from prago_cli.io.images import check_image_file, list_images
 from prago_cli.networks.guard import check_refined, choose_rotations, consult_decision, resolve_networks, skip_networks
 from prago_cli.networks.weights import CONFIDENCE_FILE, EDGES_FILE
-from prago_cli.stages.edge_reliability import judge_pairs
+from prago_cli.stages.edge_reliability import choose_alternatives, judge_pairs, pair_features
+from prago_cli.stages.edge_reliability import predict as edge_probabilities
 from prago_cli.stages.features import extract_features, match_all_pairs, match_upgraded_pairs, upgrade_features
 from prago_cli.stages.confidence import (CONFIDENCE_WARN_BELOW, SUPPORT_COLUMNS, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params,
                                         predict)
@@ -34,7 +35,7 @@ from prago_cli.stages.pairs import select_pairs
 from prago_cli.stages.rotation_averaging import average_rotations, matches_explained_score
 from prago_cli.stages.translation_averaging import position_cameras, weakly_constrained
 from prago_cli.stages.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
-from prago_cli.stages.two_view import config_for_images, estimate_all_pairs, normalise_keypoints, without_probe
+from prago_cli.stages.two_view import alternative_poses, config_for_images, estimate_all_pairs, normalise_keypoints, without_probe
 from prago_cli.stages.view_graph import ViewGraph, build_view_graph, components_of, edge_arrays, pairs_between_parts
 from prago_cli.types import CameraSpec, Evidence, ImageBoxes, ImageFeatures, ImageInfo, ModelResult, PairGeometry, RunResult
 
@@ -316,8 +317,12 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
     edge_report = None
     if edge_weights.get() is not None:
         with timer.stage("edge_reliability"):
-            ev.pairs, edge_report = judge_edges(len(images), ev.pairs, edge_weights.params, cfg)
+            ev.pairs, edge_report = judge_edges(len(images), ev, edge_weights.params, cfg)
         edge_report["dropped"] = [{"image1": images[i].name, "image2": images[j].name, "probability": p} for i, j, p in edge_report["dropped"]]
+        if "alternatives" in edge_report:
+            for c in edge_report["alternatives"]["changed"]:
+                i, j = c.pop("pair")
+                c.update(image1=images[i].name, image2=images[j].name)
     warnings += edge_weights.notes
     with timer.stage("view_graph"):
         graph = build_view_graph(len(images), ev.pairs, cfg.view_graph, active=active)
@@ -358,11 +363,32 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
                      stats=counts, timings=timer.timings, config=cfg.to_dict(), warnings=warnings)
 
 
-def judge_edges(n: int, pairs: dict, params, cfg: RunConfig) -> tuple[dict, dict]:
-    """:func:`~prago_cli.stages.edge_reliability.judge_pairs` with the run's ``networks.edge_*`` settings (``prago run``
-    and ``prago graphs``' runs both call it)."""
+def judge_edges(n: int, ev: Evidence, params, cfg: RunConfig) -> tuple[dict, dict]:
+    """The edge stage with the run's ``networks.edge_*`` settings (``prago run`` and ``prago graphs``' runs both call
+    it): under ``edge_alternatives``, the verified pairs under ``edge_threshold`` first get candidate poses and the
+    network's choice among them (:func:`~prago_cli.stages.edge_reliability.choose_alternatives`); then every pair is
+    judged (:func:`~prago_cli.stages.edge_reliability.judge_pairs`). Returns the pairs and the report (with
+    ``alternatives``: pairs given candidates, and per changed pair its candidate kind and probabilities)."""
     net = cfg.networks
-    return judge_pairs(n, pairs, params, net.edge_threshold, net.edge_bridge_threshold, net.edge_weight_floor)
+    pairs = ev.pairs
+    alt_report = None
+    if net.edge_alternatives:
+        alt_report = {"num_pairs": 0, "changed": []}
+        keys, x = pair_features(n, pairs)
+        prob = edge_probabilities(params, x) if keys else np.zeros(0)
+        weak = [p for p, v in zip(keys, prob.tolist()) if v < net.edge_threshold and pairs[p].status == "ok"]
+        alts = {}
+        for i, j in weak:
+            a = alternative_poses(pairs[(i, j)], ev.cameras[i], ev.cameras[j], ev.features[i], ev.features[j], ev.matches[(i, j)],
+                                  ev.boxes[i], ev.boxes[j], cfg.two_view, cfg.seed, tuple(net.edge_alternative_kinds))
+            if a:
+                alts[(i, j)] = a
+        pairs, rep = choose_alternatives(n, pairs, params, alts, net.edge_alternatives_margin)
+        alt_report = {"num_pairs": len(weak), **rep}
+    pairs, report = judge_pairs(n, pairs, params, net.edge_threshold, net.edge_bridge_threshold, net.edge_weight_floor)
+    if alt_report is not None:
+        report["alternatives"] = alt_report
+    return pairs, report
 
 
 class _NumpyWeights:

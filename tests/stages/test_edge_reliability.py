@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from prago_cli.geometry.rigid import Rigid3
-from prago_cli.stages.edge_reliability import (PAIR_FEATURES, UNRELIABLE, ReliabilityParams, drop_unreliable, features_from_arrays,
+from prago_cli.stages.edge_reliability import (PAIR_FEATURES, UNRELIABLE, ReliabilityParams, choose_alternatives, drop_unreliable, features_from_arrays,
                                                judge_pairs, load_params, pair_features, predict)
 from prago_cli.types import BoxMatches, PairGeometry
 
@@ -136,3 +136,32 @@ def test_shipped_weights_golden_outputs():
     with torch.no_grad():
         ref = module(torch.from_numpy(x)).numpy()
     assert np.allclose(got, ref, atol=1e-6)
+
+
+@pytest.mark.skipif(not (WEIGHTS / "edge_reliability_v1.npz").is_file(), reason="no shipped edge-reliability weights")
+def test_choose_alternatives_takes_the_pose_that_closes_the_triangles():
+    import dataclasses
+
+    params = load_params(WEIGHTS / "edge_reliability_v1.npz")
+    pairs = _pairs(5, wrong={(0, 1)}, seed=4)
+    right = _pairs(5, seed=4)[(0, 1)]
+    worse = dataclasses.replace(right, cam2_from_cam1=Rigid3(Rotation.from_rotvec([0.0, 0.0, 1.2]).as_matrix() @ right.cam2_from_cam1.R, right.cam2_from_cam1.t))
+    alts = {(0, 1): [("loose", worse), ("in_boxes", right)]}
+    out, rep = choose_alternatives(5, pairs, params, alts)
+    assert np.allclose(out[(0, 1)].cam2_from_cam1.R, right.cam2_from_cam1.R)
+    assert [c["kind"] for c in rep["changed"]] == ["in_boxes"] and rep["changed"][0]["after"] > rep["changed"][0]["before"]
+    assert not np.allclose(pairs[(0, 1)].cam2_from_cam1.R, right.cam2_from_cam1.R)  # the input is not changed
+    assert all(out[p] is pairs[p] for p in pairs if p != (0, 1))
+    # a candidate must beat the pair's own probability by more than the margin
+    assert choose_alternatives(5, pairs, params, alts, margin=1.0)[1]["changed"] == []
+
+    def prob(g):
+        keys, x = pair_features(5, {**pairs, (0, 1): g})
+        return float(predict(params, x)[keys.index((0, 1))])
+
+    own, p_worse, p_right = prob(pairs[(0, 1)]), prob(worse), prob(right)
+    assert p_right > max(own, p_worse)
+    assert rep["changed"][0]["before"] == round(own, 4) and rep["changed"][0]["after"] == round(p_right, 4)
+    margin = 0.5 * (p_worse - own) if p_worse > own else 0.0
+    got = choose_alternatives(5, pairs, params, {(0, 1): [("loose", worse)]}, margin=margin)[1]["changed"]
+    assert [c["kind"] for c in got] == (["loose"] if p_worse > own else [])

@@ -9,7 +9,9 @@ from prago_cli.stages.box_association import BoxAssociationConfig
 from prago_cli.geometry.rigid import Rigid3
 from prago_cli.geometry.rotations import so3_exp
 from prago_cli.stages.two_view import (
+    ALTERNATIVE_KINDS,
     TwoViewConfig,
+    alternative_poses,
     config_for_images,
     estimate_all_pairs,
     estimate_pair,
@@ -19,7 +21,7 @@ from prago_cli.stages.two_view import (
     translation_given_rotation,
     triangulation_angles_deg,
 )
-from prago_cli.types import CameraSpec, ImageBoxes
+from prago_cli.types import CameraSpec, ImageBoxes, ImageFeatures
 from synthetic import direction_error_deg, make_boxes, make_features, make_scene, rotation_error_deg
 
 
@@ -366,3 +368,76 @@ def test_translation_given_rotation_inliers_are_in_front(known_rotation):
         t, mask = translation_given_rotation(ax1, ax2, gt.R, 525.0, seed=seed)
         d = _depths(Rigid3(gt.R, t), ax1[mask], ax2[mask])
         assert np.all(d > 0), f"seed {seed}: {int(np.sum(~np.all(d > 0, 1)))} inliers behind a camera"
+
+
+# ------------------------------------------------------------------------------------------ alternative poses
+
+
+def _two_models(seed: int = 0):
+    """A pair whose matches hold two models: 60 true matches inside a box in both images (left half of image 1),
+    and 150 matches of a wrong relative pose outside any box (right half), so the 5-point on all matches finds the
+    wrong one. Returns (camera, features i, j, matches, boxes i, j, the true and the wrong cam2_from_cam1)."""
+    rng = np.random.default_rng(seed)
+    cam = CameraSpec("PINHOLE", 640, 480, (525.0, 525.0, 320.0, 240.0), source="user")
+    true = Rigid3(so3_exp(np.radians([2.0, -15.0, 1.0])), np.array([0.9, 0.05, 0.1]))
+    wrong = Rigid3(so3_exp(np.radians([-8.0, 25.0, 6.0])), np.array([-0.3, 0.4, 0.85]))
+
+    def points(u_lo, u_hi, n):
+        u, v = rng.uniform(u_lo, u_hi, n), rng.uniform(60, 420, n)
+        z = rng.uniform(4.0, 6.0, n)
+        return np.stack([(u - 320.0) / 525.0 * z, (v - 240.0) / 525.0 * z, z], 1)
+
+    def proj(pose, X):
+        Y = X @ pose.R.T + pose.t
+        return 525.0 * Y[:, :2] / Y[:, 2:] + np.array([320.0, 240.0])
+
+    XA, XB = points(40, 280, 60), points(380, 600, 150)
+    k1 = np.concatenate([proj(Rigid3.identity(), XA), proj(Rigid3.identity(), XB)]) + rng.normal(0, 0.3, (210, 2))
+    k2 = np.concatenate([proj(true, XA), proj(wrong, XB)]) + rng.normal(0, 0.3, (210, 2))
+
+    def feats(k):
+        n = len(k)
+        return ImageFeatures(keypoints=k, descriptors=np.zeros((n, 128), np.float32), scales=np.ones(n, np.float32),
+                             orientations=np.zeros(n, np.float32), colors=np.zeros((n, 3), np.uint8))
+
+    def box(k):
+        lo, hi = k[:60].min(0) - 5, k[:60].max(0) + 5
+        assert not np.any(np.all((k[60:] > lo) & (k[60:] < hi), axis=1)), "the wrong model's matches must lie outside the box"
+        return ImageBoxes(np.array([[lo[0], lo[1], hi[0], hi[1]]]), np.ones(1))
+
+    matches = np.stack([np.arange(210), np.arange(210)], 1)
+    return cam, feats(k1), feats(k2), matches, box(k1), box(k2), true, wrong
+
+
+def test_alternative_poses_find_the_model_inside_the_boxes():
+    cam, f1, f2, m, b1, b2, true, wrong = _two_models()
+    box_cfg = BoxAssociationConfig(min_box_matches=1)
+    g = estimate_pair(0, 1, cam, cam, f1, f2, m, b1, b2, box_cfg=box_cfg, seed=3)
+    assert g.status == "ok" and rotation_error_deg(g.cam2_from_cam1.R, wrong.R) < 0.5  # all matches: the wrong model
+    alts = alternative_poses(g, cam, cam, f1, f2, m, b1, b2, seed=3)
+    kinds = [k for k, _ in alts]
+    # in_boxes and second both find the true model; the second of them is the same pose, so it is not repeated;
+    # loose (3x the threshold on all matches) finds the wrong one again, which is the pair's own pose
+    assert kinds == ["in_boxes"]
+    a = alts[0][1]
+    assert rotation_error_deg(a.cam2_from_cam1.R, true.R) < 0.5 and direction_error_deg(a.cam2_from_cam1.t, true.t) < 2.0
+    assert a.status == "ok" and a.num_used == 60 and a.num_inliers == len(a.inlier_matches) >= 55
+    assert set(a.inlier_matches[:, 0].tolist()) <= set(range(60))  # only the true matches
+    assert (a.i, a.j, a.num_matches) == (g.i, g.j, g.num_matches) and a.reliability is None
+    assert g.cam2_from_cam1.R is not a.cam2_from_cam1.R and rotation_error_deg(g.cam2_from_cam1.R, wrong.R) < 0.5  # input kept
+    second = alternative_poses(g, cam, cam, f1, f2, m, b1, b2, seed=3, kinds=("second",))
+    assert [k for k, _ in second] == ["second"] and rotation_error_deg(second[0][1].cam2_from_cam1.R, true.R) < 0.5
+    again = alternative_poses(g, cam, cam, f1, f2, m, b1, b2, seed=3)
+    assert np.array_equal(again[0][1].cam2_from_cam1.R, a.cam2_from_cam1.R)  # deterministic
+    assert np.array_equal(again[0][1].inlier_matches, a.inlier_matches)
+
+
+def test_alternative_poses_of_a_pair_without_a_pose_and_unknown_kinds():
+    cam, f1, f2, m, b1, b2, _, _ = _two_models(1)
+    g = estimate_pair(0, 1, cam, cam, f1, f2, m, b1, b2, box_cfg=BoxAssociationConfig(min_box_matches=1))
+    assert set(ALTERNATIVE_KINDS) == {"in_boxes", "loose", "second"}
+    import dataclasses
+
+    assert alternative_poses(dataclasses.replace(g, cam2_from_cam1=None), cam, cam, f1, f2, m, b1, b2) == []
+    with pytest.raises(ValueError, match="unknown alternative kind"):
+        alternative_poses(g, cam, cam, f1, f2, m, b1, b2, kinds=("twisted",))

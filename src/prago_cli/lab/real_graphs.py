@@ -305,7 +305,7 @@ def run_subset(ev: Evidence, gt: list[Rigid3], cfg: RunConfig, edge_params=None)
     n = len(ev.cameras)
     dropped = None
     if edge_params is not None:
-        pairs, rep = judge_edges(n, ev.pairs, edge_params, cfg)
+        pairs, rep = judge_edges(n, ev, edge_params, cfg)
         ev, dropped = dataclasses.replace(ev, pairs=pairs), rep["num_dropped"]
     graph = build_view_graph(n, ev.pairs, cfg.view_graph, active=list(range(n)))
     model = [None] * n

@@ -48,6 +48,18 @@ class NetworksConfig:
     edge_threshold: float = 0.5
     edge_bridge_threshold: float = 0.0
     edge_weight_floor: float = 0.01
+    # issue #17 item 2: each verified pair that the edge network puts under edge_threshold also gets candidate poses
+    # (stages.two_view.alternative_poses: the 5-point inside matched boxes, at a looser threshold, on the matches its
+    # pose leaves out), and the network's best candidate replaces the pair's pose where its probability is higher by
+    # more than edge_alternatives_margin (stages.edge_reliability.choose_alternatives). Off: measured on real_train
+    # leave-one-scene-out (docs/networks.md), it lowers the pooled mean 2-5 % (fox most) but moves moldGoldCape's
+    # median 27.3 -> 31.0 deg, and the ground truth's own choice among these candidates gets no further.
+    edge_alternatives: bool = False
+    edge_alternatives_margin: float = 0.2
+    # the candidates tried (stages.two_view.ALTERNATIVE_KINDS). Not "second" by default: it runs USAC on the pair's
+    # outliers, which takes all its iterations (on 6 fox graphs 7.1 s of the 8.7 s the three kinds cost), and on the
+    # lab's 320 real_train graphs it moved the pooled mean only 20.98 -> 20.94 deg
+    edge_alternative_kinds: tuple[str, ...] = ("in_boxes", "loose")
     weights_dir: str | None = None  # default: $PRAGO_WEIGHTS_DIR, the packaged weights, the repository's weights/
     rago_iterations: int | None = None  # iterations of the averaging network; None: what the weights were trained for
     max_cameras: int = 500  # larger graphs take the classical path
@@ -64,6 +76,12 @@ class NetworksConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.edge_bridge_threshold <= self.edge_threshold <= 1.0 or not 0.0 < self.edge_weight_floor <= 1.0:
             raise ValueError("need 0 <= edge_bridge_threshold <= edge_threshold <= 1 and 0 < edge_weight_floor <= 1")
+        if not 0.0 <= self.edge_alternatives_margin < 1.0:
+            raise ValueError("need 0 <= edge_alternatives_margin < 1")
+        from prago_cli.stages.two_view import ALTERNATIVE_KINDS
+
+        if not self.edge_alternative_kinds or any(k not in ALTERNATIVE_KINDS for k in self.edge_alternative_kinds):
+            raise ValueError(f"edge_alternative_kinds: one or more of {', '.join(ALTERNATIVE_KINDS)}")
 
 
 class inference:

@@ -159,3 +159,34 @@ def judge_pairs(n: int, pairs: dict[tuple[int, int], PairGeometry], params: Reli
     p_of = dict(zip(keys, prob.tolist()))
     report.update(num_dropped=len(dropped), dropped=[(i, j, round(p_of[(i, j)], 4)) for i, j in dropped])
     return out, report
+
+
+def choose_alternatives(n: int, pairs: dict[tuple[int, int], PairGeometry], params: ReliabilityParams,
+                        alternatives: dict[tuple[int, int], list[tuple[str, PairGeometry]]], margin: float = 0.0
+                        ) -> tuple[dict[tuple[int, int], PairGeometry], dict]:
+    """The network choosing among a pair's poses (issue #17 item 2): each pair of ``alternatives`` (its candidates
+    from :func:`prago_cli.stages.two_view.alternative_poses`) is judged with each candidate in its place, the rest of
+    the graph as it is; the candidate with the highest probability replaces the pair's pose where that probability
+    beats the pair's own by more than ``margin``. Decisions are taken against the given graph, independently per
+    pair. Returns the pairs and a report (per changed pair: kind, probabilities before and after)."""
+    keys, x = pair_features(n, pairs)
+    base = dict(zip(keys, predict(params, x).tolist())) if keys else {}
+    out = dict(pairs)
+    changed = []
+    for p in sorted(alternatives):
+        if p not in base:
+            continue
+        best, best_p = None, base[p] + margin
+        for kind, g in alternatives[p]:
+            trial = dict(pairs)
+            trial[p] = g
+            k2, x2 = pair_features(n, trial)
+            if p not in k2:
+                continue
+            v = float(predict(params, x2[k2.index(p)][None])[0])
+            if v > best_p:
+                best, best_p = (kind, g), v
+        if best is not None:
+            out[p] = best[1]
+            changed.append({"pair": list(p), "kind": best[0], "before": round(base[p], 4), "after": round(best_p, 4)})
+    return out, {"num_judged": len(alternatives), "changed": changed}

@@ -369,3 +369,73 @@ def pair_matches_explained(
     """
     _, inl = translation_given_rotation(x1, x2, R, focal, cfg.threshold_px * DIRECTION_THRESHOLD_FACTOR, seed=seed)
     return int(inl.sum())
+
+
+# ------------------------------------------------------------------------------------------ alternative poses
+
+ALTERNATIVE_KINDS = ("in_boxes", "loose", "second")
+LOOSE_THRESHOLD_FACTOR = 3.0  # "loose": the 5-point on all matches at this many times the inlier threshold
+SAME_POSE_DEG = 1.0  # an alternative whose rotation is this close to the pair's own is not a new candidate
+
+
+def alternative_poses(
+    geom: PairGeometry,
+    cam_i: CameraSpec,
+    cam_j: CameraSpec,
+    feat_i: ImageFeatures,
+    feat_j: ImageFeatures,
+    matches: np.ndarray,
+    boxes_i: ImageBoxes,
+    boxes_j: ImageBoxes,
+    cfg: TwoViewConfig = TwoViewConfig(),
+    seed: int = 0,
+    kinds: tuple[str, ...] = ALTERNATIVE_KINDS,
+) -> list[tuple[str, PairGeometry]]:
+    """Candidate poses of an estimated pair beyond its 5-point on all matches (issue #17 item 2), each as a copy of
+    ``geom`` with its own pose, essential matrix, inliers and support:
+
+    - ``in_boxes``: the 5-point on the matches inside matched boxes (the paper's input);
+    - ``loose``: the 5-point on all matches at :data:`LOOSE_THRESHOLD_FACTOR` times the threshold;
+    - ``second``: the 5-point on the matches that the pair's own pose leaves out (a second model).
+
+    Only candidates whose rotation differs from the pair's by more than :data:`SAME_POSE_DEG`, and from each other,
+    are returned, in ``kinds`` order. Each candidate's status is ``ok`` or ``few_inliers`` as for the pair itself.
+    Deterministic: every candidate uses the pair's USAC seed."""
+    from prago_cli.geometry.rotations import angle_between
+
+    if geom.cam2_from_cam1 is None or len(matches) < 5:
+        return []
+    i, j = geom.i, geom.j
+    x1_all = normalise_keypoints(cam_i, feat_i.keypoints[matches[:, 0]])
+    x2_all = normalise_keypoints(cam_j, feat_j.keypoints[matches[:, 1]])
+    focal = 0.5 * (cam_i.mean_focal + cam_j.mean_focal)
+    seen = [geom.cam2_from_cam1.R]
+    out: list[tuple[str, PairGeometry]] = []
+    for kind in kinds:
+        c = cfg
+        if kind == "in_boxes":
+            sel = matches_in_box_pairs(feat_i.keypoints, feat_j.keypoints, matches, boxes_i, boxes_j, geom.box_matches)
+        elif kind == "loose":
+            sel = np.ones(len(matches), dtype=bool)
+            c = replace(cfg, threshold_px=cfg.threshold_px * LOOSE_THRESHOLD_FACTOR)
+        elif kind == "second":
+            own = {(int(a), int(b)) for a, b in geom.inlier_matches}
+            sel = np.array([(int(a), int(b)) not in own for a, b in matches], dtype=bool)
+        else:
+            raise ValueError(f"unknown alternative kind {kind!r} (expected one of {', '.join(ALTERNATIVE_KINDS)})")
+        if int(sel.sum()) < max(cfg.min_matches, 5):
+            continue
+        x1, x2 = x1_all[sel], x2_all[sel]
+        sol = solve_essential(x1, x2, focal, c, pair_seed(seed, i, j))
+        if sol is None:
+            continue
+        pose, E, inl = sol
+        if min(float(np.degrees(angle_between(pose.R[None], R[None])[0])) for R in seen) <= SAME_POSE_DEG:
+            continue
+        seen.append(pose.R)
+        angles = triangulation_angles_deg(pose, x1[inl], x2[inl])
+        n_inl = int(inl.sum())
+        out.append((kind, replace(geom, cam2_from_cam1=pose, E=E, inlier_matches=matches[sel][inl], num_used=int(sel.sum()), num_inliers=n_inl,
+                                  median_tri_angle_deg=float(np.median(angles)) if len(angles) else 0.0,
+                                  status="ok" if n_inl >= cfg.min_inliers else "few_inliers", probe_only=False, reliability=None)))
+    return out
