@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+from concurrent.futures import ThreadPoolExecutor
 import time
 from pathlib import Path
 from typing import Callable
@@ -377,12 +378,14 @@ def judge_edges(n: int, ev: Evidence, params, cfg: RunConfig) -> tuple[dict, dic
         keys, x = pair_features(n, pairs)
         prob = edge_probabilities(params, x) if keys else np.zeros(0)
         weak = [p for p, v in zip(keys, prob.tolist()) if v < net.edge_threshold and pairs[p].status == "ok"]
-        alts = {}
-        for i, j in weak:
-            a = alternative_poses(pairs[(i, j)], ev.cameras[i], ev.cameras[j], ev.features[i], ev.features[j], ev.matches[(i, j)],
-                                  ev.boxes[i], ev.boxes[j], cfg.two_view, cfg.seed, tuple(net.edge_alternative_kinds))
-            if a:
-                alts[(i, j)] = a
+
+        def candidates(p):
+            i, j = p
+            return alternative_poses(pairs[p], ev.cameras[i], ev.cameras[j], ev.features[i], ev.features[j], ev.matches[p],
+                                     ev.boxes[i], ev.boxes[j], cfg.two_view, cfg.seed, tuple(net.edge_alternative_kinds))
+
+        with ThreadPoolExecutor(max_workers=max(1, cfg.num_threads)) as pool:  # USAC releases the GIL; per-pair seeds
+            alts = {p: a for p, a in zip(weak, pool.map(candidates, weak)) if a}
         pairs, rep = choose_alternatives(n, pairs, params, alts, net.edge_alternatives_margin)
         alt_report = {"num_pairs": len(weak), **rep}
     pairs, report = judge_pairs(n, pairs, params, net.edge_threshold, net.edge_bridge_threshold, net.edge_weight_floor)
