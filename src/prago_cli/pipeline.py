@@ -374,7 +374,6 @@ def judge_edges(n: int, ev: Evidence, params, cfg: RunConfig) -> tuple[dict, dic
     pairs = ev.pairs
     alt_report = None
     if net.edge_alternatives:
-        alt_report = {"num_pairs": 0, "changed": []}
         keys, x = pair_features(n, pairs)
         prob = edge_probabilities(params, x) if keys else np.zeros(0)
         weak = [p for p, v in zip(keys, prob.tolist()) if v < net.edge_threshold and pairs[p].status == "ok"]
