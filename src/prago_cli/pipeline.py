@@ -607,16 +607,35 @@ def _better(new: PairGeometry, old: PairGeometry, strong_min_inliers: int) -> bo
     return (rank.get(new.status, 0), new.num_inliers) > (rank.get(old.status, 0), old.num_inliers)
 
 
+def affine_pass_pairs(n: int, matches: dict, pairs: dict, active: list[int], cfg: RunConfig) -> list[tuple[int, int]]:
+    """The pairs that ``--features auto``'s affine pass re-matches: those between the parts that SIFT's strong
+    pairs leave apart, a single strong link of under ``affine_bridge_min_inliers`` inliers not counting
+    (:func:`~prago_cli.stages.view_graph.pairs_between_parts`); at most ``affine_max_pairs``, most putative
+    matches first; in pair order. ``prago graphs`` calls it on each subset's cached evidence."""
+    todo = pairs_between_parts(n, pairs, cfg.view_graph, active=active, bridge_min_inliers=cfg.features.affine_bridge_min_inliers)
+    return sorted(sorted(todo, key=lambda p: (-len(matches[p]), p))[: cfg.features.affine_max_pairs])
+
+
+def keep_better_pairs(matches: dict, pairs: dict, todo: list[tuple[int, int]], new_matches: dict, new_pairs: dict,
+                      cfg: RunConfig) -> tuple[dict, dict, int]:
+    """The affine pass's re-estimates of ``todo`` kept where they are better supported (:func:`_better`):
+    (matches, pairs, how many were replaced), new dicts."""
+    matches, pairs = dict(matches), dict(pairs)
+    improved = 0
+    for p in todo:
+        if _better(new_pairs[p], pairs[p], cfg.view_graph.strong_min_inliers):
+            matches[p], pairs[p] = new_matches[p], new_pairs[p]
+            improved += 1
+    return matches, pairs, improved
+
+
 def _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg: RunConfig, timer: _Timer, progress):
-    """``--features auto``: asift for the images of the pairs between the parts that SIFT's strong pairs
-    leave apart, a single strong link of under ``affine_bridge_min_inliers`` inliers not counting
-    (:func:`~prago_cli.stages.view_graph.pairs_between_parts`; at most ``affine_max_pairs``, most
-    putative matches first), those pairs re-matched and re-estimated, and each re-estimate kept where it is
-    better supported (:func:`_better`). Returns (features, matches, pairs, what the pass did: for the stats)."""
-    todo = pairs_between_parts(len(images), pairs, cfg.view_graph, active=active, bridge_min_inliers=cfg.features.affine_bridge_min_inliers)
+    """``--features auto``: asift for the images of the pairs :func:`affine_pass_pairs` names, those pairs
+    re-matched and re-estimated, and each re-estimate kept where it is better supported
+    (:func:`keep_better_pairs`). Returns (features, matches, pairs, what the pass did: for the stats)."""
+    todo = affine_pass_pairs(len(images), matches, pairs, active, cfg)
     if not todo:
         return features, matches, pairs, {"pairs": 0, "images": 0, "pairs_improved": 0}
-    todo = sorted(sorted(todo, key=lambda p: (-len(matches[p]), p))[: cfg.features.affine_max_pairs])
     upgraded = sorted({k for p in todo for k in p})
     with timer.stage("features"):
         ups = upgrade_features([images[k] for k in upgraded], [features[k] for k in upgraded], cfg.features, progress)
@@ -629,12 +648,7 @@ def _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg: 
         # the full USAC run for every re-matched pair (no probe): these are the pairs that decide how the parts join
         new_pairs = estimate_all_pairs(cameras, features, new_matches, boxes, without_probe(cfg.two_view), cfg.box_association,
                                        cfg.num_threads, cfg.seed, progress)
-    matches, pairs = dict(matches), dict(pairs)
-    improved = 0
-    for p in todo:
-        if _better(new_pairs[p], pairs[p], cfg.view_graph.strong_min_inliers):
-            matches[p], pairs[p] = new_matches[p], new_pairs[p]
-            improved += 1
+    matches, pairs, improved = keep_better_pairs(matches, pairs, todo, new_matches, new_pairs, cfg)
     return features, matches, pairs, {"pairs": len(todo), "images": len(upgraded), "pairs_improved": improved}
 
 

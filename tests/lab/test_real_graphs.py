@@ -69,22 +69,38 @@ def test_graphs_hold_the_edges_and_the_run(built):
         assert registered and np.median(registered) < 5.0
 
 
-def test_the_run_matches_prago_run_on_the_whole_example(tmp_path):
-    """All 8 images as one subset: the same view graph and rotations as ``prago run`` (SIFT only, classical),
-    whose pair seeds then use the same indices."""
+@pytest.mark.parametrize("overrides", [(), ("view_graph.strong_min_inliers=200",)], ids=["default", "affine-pass"])
+def test_the_run_matches_prago_run_on_the_whole_example(tmp_path, overrides):
+    """All 8 images as one subset: the same view graph and rotations as ``prago run`` (its defaults, the affine
+    pass included, classical averaging), whose pair seeds then use the same indices. With the defaults the
+    example needs no affine pass; with fewer strong pairs its parts are apart and the pass re-matches 12 pairs
+    (8 of them kept), which the lab takes from its scene-wide cache."""
     from prago_cli.api import run as api_run
     from prago_cli.lab.real_graphs import EvidenceCache, GraphsConfig, run_subset
 
-    cfg = GraphsConfig(size=8)
+    cfg = GraphsConfig(size=8, overrides=GraphsConfig().overrides + overrides)
     # the scene-wide cache holds full two-view runs: prago run's below two_view.probe_min_images (16) images
     assert cfg.run_config().two_view.probe_confidence == 0.0 and cfg.run_config().two_view.probe_min_images > 8
+    assert cfg.run_config().features.method == "auto"
     scene = load_scene(EXAMPLE)
     cache = EvidenceCache(scene, cfg.run_config(), tmp_path)
     subset = tuple(range(8))
-    cache.ensure([(a, b) for a in subset for b in subset if a < b])
-    mine = run_subset(cache.evidence(subset), scene.cam_from_world, cfg.run_config())
+    cache.ensure([(a, b) for a in subset for b in subset if a < b], subsets=[subset])
+    ev, affine = cache.evidence_and_affine(subset)
+    mine = run_subset(ev, scene.cam_from_world, cfg.run_config())
     rc = cfg.run_config().replace(cameras={"camera_model": "PINHOLE", "camera_params": list(scene.cameras[0].params)}, networks={"confidence": "off"})
     out = api_run(EXAMPLE / "images", EXAMPLE / "boxes.json", rc)
+    assert affine == out.result.stats["affine_pass"]
+    assert (affine["pairs"] > 0) == bool(overrides)
+    theirs = out.result.pairs  # every pair as prago run holds it after the pass, pose for pose
+    assert sorted(theirs) == sorted(ev.pairs)
+    for p, g in ev.pairs.items():
+        assert (g.status, g.num_inliers, g.num_matches) == (theirs[p].status, theirs[p].num_inliers, theirs[p].num_matches), p
+        if g.cam2_from_cam1 is not None:
+            np.testing.assert_allclose(g.cam2_from_cam1.R, theirs[p].cam2_from_cam1.R, atol=1e-9)
+    sift = cache.evidence(subset, affine=False)
+    replaced = [p for p in ev.pairs if not np.array_equal(ev.matches[p], sift.matches[p])]
+    assert len(replaced) == affine["pairs_improved"]
     model = out.result.models[0]
     from prago_cli.evaluation import evaluate
 

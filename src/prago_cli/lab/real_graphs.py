@@ -15,14 +15,18 @@ For each scene:
    larger size redo no extraction. A pair's RANSAC seed is :func:`~prago_cli.stages.two_view.pair_seed` of
    its indices in the *scene* (``prago run`` on a folder holding just the subset seeds it by the indices in
    that folder: the same estimator, another random draw).
+   Then ``--features auto``'s affine pass, as ``prago run`` runs it on each subset: the pairs it would re-match
+   there (:func:`~prago_cli.pipeline.affine_pass_pairs` on the subset's SIFT evidence), each image's asift
+   upgrade and each such pair's re-match and full two-view run computed once per scene and cached too; per
+   subset the re-estimates replace the SIFT ones where ``prago run`` keeps them
+   (:func:`~prago_cli.pipeline.keep_better_pairs`).
 3. **The run's own poses.** Per subset, ``prago run``'s view graph, rotation averaging and translation
    averaging (:func:`~prago_cli.pipeline.pose_component`) on the cached evidence; each camera's rotation
    error after the model's best global rotation (as ``prago eval`` measures it), and the per-camera
    confidence inputs (:func:`~prago_cli.stages.confidence.confidence_inputs`) that ``prago run`` computes.
 
-Left out on purpose: ``--features auto``'s affine pass (it re-extracts images per subset; the graphs hold
-the SIFT pass's pairs, which are all of a run's pairs wherever strong pairs hold its images together) and
-the networks (the classical path: on real graphs the guard rejected every network answer).
+Left out on purpose: the networks that refine poses and average rotations (the classical path: on real graphs
+the guard rejected every network answer); the edge and confidence stages run as ``prago run``'s configuration says.
 
 The graphs (one per subset) hold, per pair with matched boxes: the 5-point pose (``feature_5pt``), its
 support (``prago_support``: inliers, putative matches, solver matches, matched boxes, median triangulation
@@ -52,8 +56,9 @@ from prago_cli.types import CameraSpec, Evidence, ImageBoxes, ImageFeatures, Ima
 
 Progress = Callable[[str, int, int], None]
 
-# the runtime configuration the graphs are built with: prago run's defaults, less the affine pass and the networks
-GRAPH_OVERRIDES = ("features.method=sift", "networks.refine=off", "rotation.method=irls")
+# the runtime configuration the graphs are built with: prago run's defaults (the affine pass included), less the
+# pose-refining and rotation-averaging networks
+GRAPH_OVERRIDES = ("networks.refine=off", "rotation.method=irls")
 CACHE_FORMAT = "prago-graph-cache/1"
 ROT_OK_DEG = 5.0  # the confidence's event: rotation error under this
 
@@ -187,11 +192,14 @@ def subsets_from_file(path: Path, scene: Scene) -> list[tuple[str, tuple[int, ..
 def _config_key(cfg: RunConfig) -> str:
     d = cfg.to_dict()
     used = {k: d[k] for k in ("seed", "features", "matching", "box_association", "two_view")}
+    # auto's first pass is SIFT: the SIFT pass's evidence is one cache for both (its affine pass is kept beside it)
+    used["features"] = {**used["features"], "method": "sift" if used["features"]["method"] == "auto" else used["features"]["method"]}
     return hashlib.sha256(json.dumps(used, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 class EvidenceCache:
-    """Features per image and matches + two-view geometry per pair of one scene, in scene indices; kept in
+    """Features per image and matches + two-view geometry per pair of one scene, in scene indices, and under
+    ``--features auto`` the affine pass's upgraded features per image and re-matched pairs; kept in
     ``<cache_dir>/<scene>-<config key>.pkl`` (a private cache: written by this module only)."""
 
     def __init__(self, scene: Scene, cfg: RunConfig, cache_dir: Path | None):
@@ -200,21 +208,32 @@ class EvidenceCache:
         self.features: dict[int, ImageFeatures] = {}
         self.matches: dict[tuple[int, int], np.ndarray] = {}
         self.pairs: dict[tuple[int, int], PairGeometry] = {}
+        self.affine = _empty_affine()
         if self.path is not None and self.path.is_file():
             with open(self.path, "rb") as f:
                 data = pickle.load(f)
             if data.get("format") == CACHE_FORMAT and data.get("names") == [im.name for im in scene.images]:
                 self.features, self.matches, self.pairs = data["features"], data["matches"], data["pairs"]
+                self.affine = data.get("affine") or _empty_affine()
 
-    def ensure(self, pairs: list[tuple[int, int]], progress: Progress | None = None) -> None:
-        """Compute what ``pairs`` need and is not cached yet; save the cache."""
+    def ensure(self, pairs: list[tuple[int, int]], progress: Progress | None = None,
+               subsets: list[tuple[int, ...]] | None = None) -> None:
+        """Compute what ``pairs`` need and is not cached yet, then (under ``--features auto``) what the affine
+        pass of each of ``subsets`` needs; save the cache."""
+        changed = self._ensure_sift(pairs, progress)
+        if subsets and self.cfg.features.method == "auto":
+            changed = self._ensure_affine(subsets, progress) or changed
+        if changed:
+            self._save()
+
+    def _ensure_sift(self, pairs: list[tuple[int, int]], progress: Progress | None) -> bool:
         from prago_cli.pipeline import _EMPTY_FEATURES
         from prago_cli.stages.features import extract_features, match_all_pairs
         from prago_cli.stages.two_view import estimate_all_pairs
 
         todo = sorted({p for p in pairs if p not in self.pairs})
         if not todo:
-            return
+            return False
         s, cfg = self.scene, self.cfg
         need = sorted({k for p in todo for k in p} - set(self.features))
         for start in range(0, len(need), 64):
@@ -233,17 +252,56 @@ class EvidenceCache:
                 self.pairs[p] = geo[p]
             if progress:
                 progress(f"pairs {s.name}", min(start + 500, len(todo)), len(todo))
-        self._save()
+        return True
+
+    def _ensure_affine(self, subsets: list[tuple[int, ...]], progress: Progress | None) -> bool:
+        """The affine pass's work for ``subsets``: which pairs ``prago run`` would re-match in each (on its SIFT
+        evidence), then for those not cached yet the asift upgrade of their images, their re-matches and their full
+        two-view runs (the same functions and seeds as ``prago run``'s pass, in scene indices)."""
+        from prago_cli.pipeline import affine_pass_pairs
+        from prago_cli.stages.features import match_upgraded_pairs, upgrade_features
+        from prago_cli.stages.two_view import estimate_all_pairs, without_probe
+
+        s, cfg = self.scene, self.cfg
+        need: set[tuple[int, int]] = set()
+        for subset in subsets:
+            ev = self.evidence(subset, affine=False)
+            need.update((subset[i], subset[j]) for i, j in affine_pass_pairs(len(subset), ev.matches, ev.pairs, list(range(len(subset))), cfg))
+        todo = sorted(need - set(self.affine["pairs"]))
+        if not todo:
+            return False
+        images = sorted({k for p in todo for k in p})
+        ups = {}
+        for start in range(0, len(images), 64):
+            chunk = images[start : start + 64]
+            for k, u in zip(chunk, upgrade_features([s.images[k] for k in chunk], [self.features[k] for k in chunk], cfg.features)):
+                ups[k] = dataclasses.replace(u, union=_light(u.union))  # the union's descriptors are never matched
+                self.affine["union"][k] = ups[k].union
+            if progress:
+                progress(f"affine features {s.name}", min(start + 64, len(images)), len(images))
+        feats = {k: self.affine["union"][k] for k in images}
+        for start in range(0, len(todo), 500):
+            chunk = todo[start : start + 500]
+            m = match_upgraded_pairs(ups, chunk, cfg.matching)
+            flist = [feats.get(k) for k in range(len(s.images))]
+            geo = estimate_all_pairs(s.cameras, flist, m, s.boxes, without_probe(cfg.two_view), cfg.box_association, cfg.num_threads, cfg.seed)
+            for p in chunk:
+                self.affine["matches"][p] = m[p].astype(np.int32)
+                self.affine["pairs"][p] = geo[p]
+            if progress:
+                progress(f"affine pairs {s.name}", min(start + 500, len(todo)), len(todo))
+        return True
 
     def _save(self) -> None:
         if self.path is None:
             return
-        light = {k: dataclasses.replace(f, descriptors=np.zeros((0, 128), np.float32), extra_descriptors=np.zeros((0, 128), np.float32),
-                                        extra_keypoint=np.zeros(0, np.int64)) for k, f in self.features.items()}
+        light = {k: _light(f) for k, f in self.features.items()}
         names = [im.name for im in self.scene.images]
-        _dump(self.path, {"format": CACHE_FORMAT, "names": names, "features": self.features, "matches": self.matches, "pairs": self.pairs})
+        _dump(self.path, {"format": CACHE_FORMAT, "names": names, "features": self.features, "matches": self.matches, "pairs": self.pairs,
+                          "affine": self.affine})
         # what the poses need (no descriptors): the workers of scene_graphs read this one
-        _dump(self.light_path, {"format": CACHE_FORMAT, "names": names, "features": light, "matches": self.matches, "pairs": self.pairs})
+        _dump(self.light_path, {"format": CACHE_FORMAT, "names": names, "features": light, "matches": self.matches, "pairs": self.pairs,
+                                "affine": self.affine})
 
     @property
     def light_path(self) -> Path:
@@ -257,10 +315,43 @@ class EvidenceCache:
         with open(c.light_path, "rb") as f:
             data = pickle.load(f)
         c.features, c.matches, c.pairs = data["features"], data["matches"], data["pairs"]
+        c.affine = data.get("affine") or _empty_affine()
         return c
 
-    def evidence(self, subset: tuple[int, ...]) -> Evidence:
-        """The subset's evidence in local indices (0..len(subset)-1), as ``prago run`` holds it."""
+    def evidence(self, subset: tuple[int, ...], affine: bool = True) -> Evidence:
+        """The subset's evidence in local indices (0..len(subset)-1), as ``prago run`` holds it: after the affine
+        pass under ``--features auto`` (``affine=False``: the SIFT pass's)."""
+        return self.evidence_and_affine(subset, affine)[0]
+
+    def evidence_and_affine(self, subset: tuple[int, ...], affine: bool = True) -> tuple[Evidence, dict | None]:
+        """:meth:`evidence` and what the affine pass did there (``prago_run.json``'s ``stats.affine_pass``; None
+        when it does not run)."""
+        from prago_cli.pipeline import affine_pass_pairs, keep_better_pairs
+        from prago_cli.stages.two_view import normalise_keypoints
+
+        ev = self._sift_evidence(subset)
+        if not affine or self.cfg.features.method != "auto":
+            return ev, None
+        n = len(subset)
+        todo = affine_pass_pairs(n, ev.matches, ev.pairs, list(range(n)), self.cfg)
+        if not todo:
+            return ev, {"pairs": 0, "images": 0, "pairs_improved": 0}
+        missing = [p for p in todo if (subset[p[0]], subset[p[1]]) not in self.affine["pairs"]]
+        if missing:
+            raise KeyError(f"the cache lacks the affine pass of pair {missing[0]} of subset {subset} (call ensure with the subset)")
+        upgraded = sorted({k for p in todo for k in p})
+        features = list(ev.features)
+        normalised = list(ev.normalised)
+        for k in upgraded:
+            features[k] = self.affine["union"][subset[k]]
+            normalised[k] = normalise_keypoints(ev.cameras[k], features[k].keypoints)
+        new_matches = {(i, j): self.affine["matches"][(subset[i], subset[j])].astype(np.int64) for i, j in todo}
+        new_pairs = {(i, j): dataclasses.replace(self.affine["pairs"][(subset[i], subset[j])], i=i, j=j) for i, j in todo}
+        matches, pairs, improved = keep_better_pairs(ev.matches, ev.pairs, todo, new_matches, new_pairs, self.cfg)
+        ev = dataclasses.replace(ev, features=features, matches=matches, pairs=pairs, normalised=normalised)
+        return ev, {"pairs": len(todo), "images": len(upgraded), "pairs_improved": improved}
+
+    def _sift_evidence(self, subset: tuple[int, ...]) -> Evidence:
         from prago_cli.stages.two_view import normalise_keypoints
 
         s = self.scene
@@ -275,6 +366,16 @@ class EvidenceCache:
         feats = [self.features[g] for g in subset]
         return Evidence(cameras=cams, boxes=[s.boxes[g] for g in subset], features=feats, matches=matches, pairs=pairs,
                         normalised=[normalise_keypoints(c, f.keypoints) for c, f in zip(cams, feats)])
+
+
+def _empty_affine() -> dict:
+    return {"union": {}, "matches": {}, "pairs": {}}
+
+
+def _light(f: ImageFeatures) -> ImageFeatures:
+    """Features without descriptors (what the poses need)."""
+    return dataclasses.replace(f, descriptors=np.zeros((0, 128), np.float32), extra_descriptors=np.zeros((0, 128), np.float32),
+                               extra_keypoint=np.zeros(0, np.int64))
 
 
 def _dump(path: Path, data: dict) -> None:
@@ -435,7 +536,7 @@ def scene_graphs(spec: SceneSpec, cfg: GraphsConfig, cache_dir: Path | None, pro
         sampled = sample_subsets(covisibility(scene.cam_from_world, cfg.max_view_angle_deg), cfg.size, count, cfg.seed)
         named = [(f"s{k:05d}", s) for k, s in enumerate(sampled)]
     cache = EvidenceCache(scene, rcfg, cache_dir)
-    cache.ensure([(a, b) for _, s in named for ai, a in enumerate(s) for b in s[ai + 1 :]], progress)
+    cache.ensure([(a, b) for _, s in named for ai, a in enumerate(s) for b in s[ai + 1 :]], progress, subsets=[s for _, s in named])
     stats = {"graphs": 0, "cameras": 0, "registered": 0, "under_5_deg": 0}
     tasks = [(spec, cfg, k, key, subset) for k, (key, subset) in enumerate(named)]
     if workers > 1 and cache_dir is not None and len(tasks) > 1 and cfg.run:
@@ -472,10 +573,12 @@ def scene_graphs(spec: SceneSpec, cfg: GraphsConfig, cache_dir: Path | None, pro
 
 
 def _one_graph(scene: Scene, cache: EvidenceCache, rcfg: RunConfig, cfg: GraphsConfig, k: int, key: str, subset: tuple[int, ...], split: str):
-    ev = cache.evidence(subset)
+    ev, affine = cache.evidence_and_affine(subset)
     run = run_subset(ev, [scene.cam_from_world[g] for g in subset], rcfg, edge_params(rcfg)[0]) if cfg.run else None
     meta = {"generator": "prago graphs", "scene": scene.name, "subset": key, "index": k, "split": split,
             "images": [scene.images[g].name for g in subset], "seed": cfg.seed, "max_view_angle_deg": cfg.max_view_angle_deg}
+    if affine is not None:
+        meta["affine_pass"] = affine
     return poser_graph(scene, subset, ev, run, meta)
 
 
