@@ -185,7 +185,7 @@ def pose_component(component: list[int], graph: ViewGraph, ev: Evidence, cfg: Ru
     weak = weakly_constrained(len(component), pos.edges)
     in_graph = set(graph_edges)
     tier = np.array([2 if e in attach else (1 if e in in_graph else 0) for e in ra_edges], dtype=np.int64)
-    support = np.array([[g.num_inliers, g.num_matches, len(g.box_matches), g.median_tri_angle_deg] for g in (ev.pairs[e] for e in ra_edges)],
+    support = np.array([[g.num_inliers, g.num_matches, len(g.box_matches), g.median_tri_angle_deg, float(g.affine)] for g in (ev.pairs[e] for e in ra_edges)],
                        dtype=np.float64).reshape(-1, SUPPORT_COLUMNS)
     local = {g: k for k, g in enumerate(component)}
     outside = np.zeros(len(component), dtype=bool)
@@ -624,7 +624,7 @@ def keep_better_pairs(matches: dict, pairs: dict, todo: list[tuple[int, int]], n
     improved = 0
     for p in todo:
         if _better(new_pairs[p], pairs[p], cfg.view_graph.strong_min_inliers):
-            matches[p], pairs[p] = new_matches[p], new_pairs[p]
+            matches[p], pairs[p] = new_matches[p], dataclasses.replace(new_pairs[p], affine=True)
             improved += 1
     return matches, pairs, improved
 

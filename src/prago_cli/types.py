@@ -155,6 +155,7 @@ class PairGeometry:
     median_tri_angle_deg: float = 0.0  # median triangulation angle of the inliers
     probe_only: bool = False  # the estimate is two_view's short probe's, not a full USAC run (see TwoViewConfig)
     reliability: float | None = None  # P(rotation error < 5 deg) from stages.edge_reliability; None: not judged
+    affine: bool = False  # the estimate is --features auto's affine pass's (asift matches), kept over the SIFT one
 
     @property
     def pair(self) -> tuple[int, int]:

@@ -22,7 +22,9 @@ def _graph(n=5, wrong_edge=None, seed=0):
     rel = np.array([R[j] @ R[i].T for i, j in edges])
     if wrong_edge is not None:
         rel[wrong_edge] = Rotation.from_rotvec([0.0, 0.0, np.radians(40.0)]).as_matrix() @ rel[wrong_edge]
-    support = np.c_[rng.integers(50, 500, len(edges)), np.full(len(edges), 1000), rng.integers(3, 20, len(edges)), rng.uniform(2, 20, len(edges))]
+    # the last column: the pose is the affine pass's (here the pairs of camera 0)
+    support = np.c_[rng.integers(50, 500, len(edges)), np.full(len(edges), 1000), rng.integers(3, 20, len(edges)), rng.uniform(2, 20, len(edges)),
+                    (np.asarray(edges)[:, 0] == 0).astype(float)]
     centres = rng.normal(size=(n, 3))
     dirs = centres[edges[:, 0]] - centres[edges[:, 1]]
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -40,6 +42,8 @@ def test_inputs_of_an_exact_graph():
     assert np.allclose(ci.node_x[:, 14], 0.0, atol=1e-3) and (ci.node_x[:, 15] == 1).all()  # exact cycles
     assert np.allclose(ci.edge_x[:, 9], 0.0, atol=1e-3) and (ci.edge_x[:, 11] == 1).all()  # every edge in an exact triangle
     assert np.allclose(ci.edge_x[:, 10], np.log1p(3) / 3.0)  # 3 triangles through each edge of 5 cameras
+    assert (ci.edge_x[:, 12] == (edges[:, 0] == 0)).all()  # the affine pass's poses
+    assert ci.node_x[0, 24] == 1.0 and np.allclose(ci.node_x[1:, 24], 0.25)  # camera 0's 4 pairs; 1 of each other's 4
 
 
 def test_a_wrong_edge_shows_in_its_cameras_inputs():

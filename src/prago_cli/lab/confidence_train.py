@@ -408,7 +408,7 @@ def card(info: dict) -> str:
         lines.append("")
     if "dev_graphs" in info:
         dv = info["dev_graphs"]
-        lines += ["## Dev sets (never trained on; graphs of their subsets.json, SIFT-only runs)", "",
+        lines += ["## Dev sets (never trained on; graphs of their subsets.json, prago run's own runs)", "",
                   *metrics_table({**dv["per_scene"], "pooled": dv["pooled"]}), ""]
     lines += card_files(info)
     return "\n".join(lines)

@@ -291,7 +291,7 @@ def card(info: dict) -> str:
         lines += [f"## Leave-one-scene-out (each scene scored by an ensemble trained on the other groups; threshold {info['threshold']})", "",
                   *_rows({**{f"{k} (held out)": v for k, v in lo["per_scene"].items()}, "pooled": lo["pooled"]}, info["threshold"]), ""]
     if "dev_graphs" in info:
-        lines += ["## Dev sets (never trained on; graphs of their subsets.json, SIFT-only runs)", "", *_rows(info["dev_graphs"]["per_scene"], info["threshold"]), ""]
+        lines += ["## Dev sets (never trained on; graphs of their subsets.json, prago run's own runs)", "", *_rows(info["dev_graphs"]["per_scene"], info["threshold"]), ""]
     lines += card_files(info)
     return "\n".join(lines)
 

@@ -28,9 +28,9 @@ import numpy as np
 CONFIDENCE_WARN_BELOW = 0.5  # the run summary warns about registered images under this confidence
 CONSISTENT_DEG = 3.0  # an edge (or a rotation cycle) within this many degrees agrees with the averaged rotations
 MAX_TRIANGLE_NEIGHBOURS = 16  # cycles through a camera: among its strongest edges only (bounded cost on large graphs)
-NODE_FEATURES = 24
-EDGE_FEATURES = 12
-SUPPORT_COLUMNS = 4
+NODE_FEATURES = 25
+EDGE_FEATURES = 13
+SUPPORT_COLUMNS = 5
 WEIGHTS_FILE = "confidence.npz"
 
 
@@ -74,7 +74,7 @@ def confidence_inputs(
         edge_index: (E, 2) local indices ``i < j`` of the pairs the rotation averaging used.
         R_rel: (E, 3, 3) their ``cam2_from_cam1`` rotations (1 = i, 2 = j).
         support: (E, SUPPORT_COLUMNS) per pair: 5-point inliers, putative matches, matched boxes, median
-            triangulation angle (deg).
+            triangulation angle (deg), 1 where the pose is the affine pass's (asift matches) else 0.
         tier: (E,) 0 = verified pair not selected as an edge, 1 = view-graph edge, 2 = attach-tier edge.
         R_abs: (n, 3, 3) averaged ``cam_from_world`` rotations.
         centres: (n, 3) camera centres from translation averaging, or None.
@@ -82,17 +82,17 @@ def confidence_inputs(
             world directions of ``c_i - c_j``; None when there are none.
         outside_main_part: (n,) bool, weakly_constrained: (n,) bool.
 
-    Edge inputs: support (inliers, ratio, boxes, triangulation angle), tier, residual against the
+    Edge inputs: support (inliers, ratio, boxes, triangulation angle, from the affine pass), tier, residual against the
     averaged rotations, BATA's direction residual, and the rotation triangles through the edge (smallest cycle
     error, how many agree). Node inputs: aggregates of the camera's edges (degree, inlier mass, strongest and
     second-strongest, smallest and second-smallest residual, consistent edges and their mass, the strongest
-    consistent edge), the triangles through it, its part and constraint, and the
+    consistent edge, the share of its edges from the affine pass), the triangles through it, its part and constraint, and the
     component's own statistics (size, median residual, share of consistent edges, median inliers, share outside
     the main part, median direction residual)."""
     edge_index = np.asarray(edge_index, dtype=np.int64).reshape(-1, 2)
     E = len(edge_index)
     sup = np.asarray(support, dtype=np.float64).reshape(E, SUPPORT_COLUMNS)
-    inl, nm, nb, tri = sup[:, 0], sup[:, 1], sup[:, 2], sup[:, 3]
+    inl, nm, nb, tri, aff = sup[:, 0], sup[:, 1], sup[:, 2], sup[:, 3], sup[:, 4]
     ii, jj = edge_index[:, 0], edge_index[:, 1]
     R_rel = np.asarray(R_rel, dtype=np.float64).reshape(E, 3, 3)
     if E:
@@ -127,6 +127,7 @@ def confidence_inputs(
             edge_x[k, 9] = _lg(min(cyc), 3.0) if cyc else none
             edge_x[k, 10] = _lg(sum(1 for x in cyc if x < CONSISTENT_DEG), 3.0)
             edge_x[k, 11] = float(bool(cyc))
+        edge_x[:, 12] = aff
 
     consistent = res < CONSISTENT_DEG
     g_med = float(np.median(res)) if E else 0.0
@@ -166,6 +167,7 @@ def confidence_inputs(
         f[18] = float(np.mean([x < CONSISTENT_DEG for x in cyc])) if cyc else 0.0
         f[19] = _lg(w[cons].max() if cons.any() else 0.0, 6.0)
         f[23] = _lg(np.sort(r)[1], 3.0) if len(r) > 1 else none
+        f[24] = float(np.mean(aff[ks]))
     return ConfidenceInputs(node_x.astype(np.float32), edge_index, edge_x.astype(np.float32))
 
 
