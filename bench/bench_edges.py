@@ -6,7 +6,7 @@
 ``--graphs``, ``--cache`` and ``--boxes``: the file, evidence cache and boxes of ``prago graphs`` over
 ``../shared/data/real_train`` (the commands in ``weights/EDGES.md``). For each scene group an ensemble is trained
 (the shipped weights' recorded config, ``weights/edges_config.json``) on the other groups; on the held-out scene's
-first ``--per-scene`` graphs the lab's run (``prago graphs``' own: SIFT only, the classical averaging) is repeated
+first ``--per-scene`` graphs the lab's run (``prago graphs``' own: ``prago run``'s evidence, its affine pass included, and the classical averaging) is repeated
 three ways from the cached evidence:
 
 - ``classical``: without the network (what ``prago graphs`` recorded);

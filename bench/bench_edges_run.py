@@ -2,7 +2,7 @@
 
     python bench/bench_edges_run.py --graphs real_graphs_run.json [--per-scene 10] [--variants ...] [--json FILE]
 
-``bench/bench_edges.py`` replays the lab's SIFT-only runs from the cached evidence; this one runs the whole pipeline
+``bench/bench_edges.py`` replays the lab's runs from the cached evidence (the affine pass included, pair seeds by scene indices); this one runs the whole pipeline
 (``pipeline.run``, in this process) on the same graphs' images, so ``--features auto``'s affine pass acts as it does
 for a user. ``--graphs``: ``prago graphs``' file over ``../shared/data/real_train`` (the commands in
 ``weights/EDGES.md``); its first ``--per-scene`` graphs of each scene are run. For each scene group an ensemble is
