@@ -22,6 +22,14 @@ def require_shared_data(path: Path = SHARED_DATA) -> Path:
     return path
 
 
+def require_lab_files(*paths: Path) -> None:
+    """Exit 2 with a one-line message when one of the lab's files (graphs, boxes, caches) is absent."""
+    for p in paths:
+        if not p.exists():
+            print(f"bench: {p} is absent (make it with the commands of weights/EDGES.md). Nothing was measured.", file=sys.stderr)
+            sys.exit(2)
+
+
 def gt_intrinsics(dataset: Path) -> tuple[str, tuple[float, ...]]:
     """Model and parameters of the first camera of a COLMAP text model (the sets share one camera)."""
     for line in (dataset / "gt" / "cameras.txt").read_text().splitlines():

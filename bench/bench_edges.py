@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, require_shared_data  # noqa: E402
+from _common import ROOT, require_lab_files, require_shared_data  # noqa: E402
 
 VARIANTS = ("classical", "weights", "cut")
 ALTERNATIVE_VARIANTS = ("alternatives", "oracle")
@@ -117,10 +117,7 @@ def main() -> int:
     args = ap.parse_args()
     variants = VARIANTS + (ALTERNATIVE_VARIANTS if args.alternatives else ())
     require_shared_data(args.real_train)
-    for p in (args.graphs, args.cache, args.boxes):
-        if not p.exists():
-            print(f"bench: {p} is absent (make it with the commands of weights/EDGES.md). Nothing was measured.", file=sys.stderr)
-            return 2
+    require_lab_files(args.graphs, args.cache, args.boxes)
 
     import pycolmap
 

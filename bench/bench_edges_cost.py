@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, link_subset, require_shared_data  # noqa: E402
+from _common import ROOT, link_subset, require_lab_files, require_shared_data  # noqa: E402
 
 VARIANTS = {
     "classical": ["--no-refine", "--rotation-averaging", "irls"],
@@ -44,10 +44,7 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     require_shared_data(args.real_train)
-    for p in (args.graphs, args.boxes):
-        if not p.exists():
-            print(f"bench: {p} is absent (make it with the commands of weights/EDGES.md). Nothing was measured.", file=sys.stderr)
-            return 2
+    require_lab_files(args.graphs, args.boxes)
     from prago_cli.lab.posernet_json import iter_posernet_json
 
     graphs: dict[str, list] = {}

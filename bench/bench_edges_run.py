@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, link_subset, require_shared_data  # noqa: E402
+from _common import ROOT, link_subset, require_lab_files, require_shared_data  # noqa: E402
 from bench_edges import score, summary  # noqa: E402
 
 VARIANTS = ("classical", "edges", "alternatives", "default")
@@ -117,10 +117,7 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     require_shared_data(args.real_train)
-    for p in (args.graphs, args.boxes):
-        if not p.exists():
-            print(f"bench: {p} is absent (make it with the commands of weights/EDGES.md). Nothing was measured.", file=sys.stderr)
-            return 2
+    require_lab_files(args.graphs, args.boxes)
     for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(v, "1")
 

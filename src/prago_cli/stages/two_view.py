@@ -248,16 +248,18 @@ def estimate_pair(
     if sol is None:
         geom.status = "ransac_failed"
         return geom
+    return replace(geom, **_solution_fields(sol, used, x1, x2, cfg.min_inliers))
+
+
+def _solution_fields(sol, used: np.ndarray, x1: np.ndarray, x2: np.ndarray, min_inliers: int) -> dict:
+    """A 5-point solution (pose, E, inlier mask over ``used``) as :class:`PairGeometry` fields: the pose, its
+    inliers and their median triangulation angle, and the status (``ok``, or ``few_inliers`` under ``min_inliers``)."""
     cam2_from_cam1, E, inl = sol
-    geom.cam2_from_cam1 = cam2_from_cam1
-    geom.E = E
-    geom.inlier_matches = used[inl]
-    geom.num_inliers = int(inl.sum())
     angles = triangulation_angles_deg(cam2_from_cam1, x1[inl], x2[inl])
-    geom.median_tri_angle_deg = float(np.median(angles)) if len(angles) else 0.0
-    if geom.num_inliers < cfg.min_inliers:
-        geom.status = "few_inliers"
-    return geom
+    n_inl = int(inl.sum())
+    return {"cam2_from_cam1": cam2_from_cam1, "E": E, "inlier_matches": used[inl], "num_inliers": n_inl,
+            "median_tri_angle_deg": float(np.median(angles)) if len(angles) else 0.0,
+            "status": "ok" if n_inl >= min_inliers else "few_inliers"}
 
 
 def estimate_all_pairs(
@@ -429,13 +431,10 @@ def alternative_poses(
         sol = solve_essential(x1, x2, focal, c, pair_seed(seed, i, j))
         if sol is None:
             continue
-        pose, E, inl = sol
+        pose = sol[0]
         if min(float(np.degrees(angle_between(pose.R[None], R[None])[0])) for R in seen) <= SAME_POSE_DEG:
             continue
         seen.append(pose.R)
-        angles = triangulation_angles_deg(pose, x1[inl], x2[inl])
-        n_inl = int(inl.sum())
-        out.append((kind, replace(geom, cam2_from_cam1=pose, E=E, inlier_matches=matches[sel][inl], num_used=int(sel.sum()), num_inliers=n_inl,
-                                  median_tri_angle_deg=float(np.median(angles)) if len(angles) else 0.0,
-                                  status="ok" if n_inl >= cfg.min_inliers else "few_inliers", probe_only=False, reliability=None)))
+        out.append((kind, replace(geom, **_solution_fields(sol, matches[sel], x1, x2, cfg.min_inliers), num_used=int(sel.sum()),
+                                  probe_only=False, reliability=None)))
     return out
