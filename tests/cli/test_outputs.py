@@ -258,3 +258,32 @@ def test_bundle_adjusted_runs_are_byte_identical_too(tmp_path):
         prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", cfg).write(tmp_path / str(k))
         outs.append(tuple((tmp_path / str(k) / "0" / name).read_bytes() for name in ("cameras.bin", "images.bin", "points3D.bin")))
     assert outs[0] == outs[1]
+
+
+def _wrapped(signal_error: BaseException) -> RuntimeError:
+    """An error as pycolmap raises it when a signal lands in its import: RuntimeError from ImportError from the signal."""
+    try:
+        try:
+            try:
+                raise signal_error
+            except BaseException as e:
+                raise ImportError("initialization failed") from e
+        except ImportError:
+            raise RuntimeError("Cannot import the C++ backend pycolmap._core.")
+    except RuntimeError as e:
+        return e
+
+
+@pytest.mark.parametrize("kind, code", [("SIGINT", EXIT_SIGINT), ("SIGTERM", EXIT_SIGTERM)])
+def test_a_signal_wrapped_by_a_library_still_ends_as_the_signal(kind, code, capsys):
+    from prago_cli.cli._common import Terminated, fail
+
+    make = KeyboardInterrupt if kind == "SIGINT" else Terminated
+    with pytest.raises(SystemExit) as ex:
+        fail(_wrapped(make()))
+    assert ex.value.code == code
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: interrupted")
+    with pytest.raises(SystemExit) as ex:  # the same chain without a signal is an internal error
+        fail(_wrapped(ValueError("no")))
+    assert ex.value.code == 1

@@ -43,6 +43,9 @@ def fail(err: Exception, verbose: int = 0) -> NoReturn:
     """
     from rich.markup import escape
 
+    sig = signal_behind(err)
+    if sig is not None:  # e.g. Ctrl-C while pycolmap imports: its C++ module's init turns it into an ImportError
+        interrupted(sig)
     out = console()
     if isinstance(err, PragoError):
         out.print(f"[bold red]error:[/] {escape(str(err))}", soft_wrap=True)
@@ -51,6 +54,22 @@ def fail(err: Exception, verbose: int = 0) -> NoReturn:
         traceback.print_exc()
     out.print(f"[bold red]internal error:[/] {escape(type(err).__name__ + ': ' + str(err))} (rerun with -v for the traceback)", soft_wrap=True)
     sys.exit(EXIT_INTERNAL)
+
+
+def signal_behind(err: BaseException) -> BaseException | None:
+    """The ``KeyboardInterrupt`` or :class:`Terminated` that ``err`` was raised from or while handling (its
+    ``__cause__`` and ``__context__`` chains), or None: a signal that a library wrapped in its own error is still a
+    signal (pycolmap turns one during its import into ``RuntimeError`` from ``ImportError``)."""
+    todo, seen = [err], set()
+    while todo:
+        e = todo.pop()
+        if e is None or id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, (KeyboardInterrupt, Terminated)):
+            return e
+        todo += [e.__cause__, e.__context__]
+    return None
 
 
 class Terminated(BaseException):
