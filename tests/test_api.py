@@ -26,7 +26,9 @@ def output():
 def test_run_returns_pycolmap_reconstructions(output):
     rec = output.reconstructions[0]
     assert isinstance(rec, pycolmap.Reconstruction)
-    assert rec.num_reg_images() == 8 and rec.num_points3D() == output.summary["models"][0]["num_points3D"] > 1000
+    assert rec.num_reg_images() == 8 and rec.num_points3D() == output.summary["models"][0]["num_points3D"] > 500
+    # no two-view tracks but through an image that the longer ones observe fewer than 100 times
+    assert np.mean([p.track.length() >= 3 for p in rec.points3D.values()]) > 0.5
     names = sorted(image.name for image in rec.images.values())
     assert names == sorted(output.summary["images"])
     assert 0.2 < np.mean([p.error for p in rec.points3D.values()]) < 1.5

@@ -99,7 +99,7 @@ def exact():
 
 def test_triangulate_tracks_exact(exact):
     scene, _, tracks, pids, keypoints, normalised, poses = exact
-    X, kept, err = triangulate_tracks(tracks, scene.cameras, keypoints, normalised, poses)
+    X, kept, err = triangulate_tracks(tracks, scene.cameras, keypoints, normalised, poses, TriangulationConfig(min_track_length=2))
     assert len(X) == len(kept) == len(err) == len(tracks)
     # every track comes back whole (the output order is not the input order)
     assert sorted(map(lambda t: t.tobytes(), kept)) == sorted(map(lambda t: t.tobytes(), tracks))
@@ -164,15 +164,43 @@ def test_triangulate_rejects_tiny_triangulation_angles():
 
 def test_triangulate_min_track_length_and_unposed_images(exact):
     scene, _, tracks, pids, keypoints, normalised, poses = exact
-    X, kept, _ = triangulate_tracks(tracks, scene.cameras, keypoints, normalised, poses, TriangulationConfig(min_track_length=5))
+    X, kept, _ = triangulate_tracks(tracks, scene.cameras, keypoints, normalised, poses,
+                                    TriangulationConfig(min_track_length=5, short_tracks_below_observations=0))
     assert all(len(t) >= 5 for t in kept)
     assert len(kept) == sum(len(t) >= 5 for t in tracks)
     # observations in images without a pose are dropped before triangulation
     some = {k: poses[k] for k in (0, 1, 2)}
-    X, kept, _ = triangulate_tracks(tracks, scene.cameras, keypoints, normalised, some)
+    X, kept, _ = triangulate_tracks(tracks, scene.cameras, keypoints, normalised, some, TriangulationConfig(min_track_length=2))
     assert all(set(t[:, 0].tolist()) <= {0, 1, 2} for t in kept)
     expected = sum(np.isin(t[:, 0], [0, 1, 2]).sum() >= 2 for t in tracks)
     assert len(kept) == expected
+
+
+def test_two_view_tracks_only_where_an_image_needs_them(exact):
+    """The default leaves two-view tracks out (min_track_length 3), except through an image that the longer
+    tracks observe fewer than short_tracks_below_observations times: there its two-view tracks are kept."""
+    scene, _, tracks, pids, keypoints, normalised, poses = exact
+    X, kept, _ = triangulate_tracks(tracks, scene.cameras, keypoints, normalised, poses)
+    n_long = sum(len(t) >= 3 for t in tracks)
+    assert TriangulationConfig().min_track_length == 3 and n_long < len(tracks)
+    seen = np.bincount(np.concatenate([t[:, 0] for t in tracks if len(t) >= 3]), minlength=scene.n_cams)
+    assert seen.min() >= 100  # every image is well observed by the longer tracks: no two-view track is kept
+    assert len(kept) == n_long and all(len(t) >= 3 for t in kept)
+    # image 4 keeps 20 of its longer tracks (the others cut to their views in images 0 and 4): observed fewer
+    # than 100 times by the longer ones, it gets its two-view tracks back, and no other image gets any
+    thin = []
+    for t in tracks:
+        if 4 in t[:, 0] and len(t) >= 3 and len(thin) >= 20:
+            t = t[np.isin(t[:, 0], [0, 4])]
+        thin.append(t)
+    X, kept, _ = triangulate_tracks(thin, scene.cameras, keypoints, normalised, poses)
+    short = [t for t in kept if len(t) == 2]
+    assert short and all(4 in t[:, 0] for t in short)
+    assert len(short) == sum(len(t) == 2 and 4 in t[:, 0] for t in thin)
+    assert sum(len(t) >= 3 for t in kept) == sum(len(t) >= 3 for t in thin)
+    # off (0): two-view tracks never kept
+    X, kept, _ = triangulate_tracks(thin, scene.cameras, keypoints, normalised, poses, TriangulationConfig(short_tracks_below_observations=0))
+    assert all(len(t) >= 3 for t in kept)
 
 
 def test_triangulate_with_noise_reports_reprojection_error():

@@ -7,7 +7,8 @@ against the epipolar geometry of those poses, which lengthens tracks the way a g
 establishment does. Each track is triangulated by the multi-view DLT on undistorted, normalised
 coordinates; observations behind a camera or with a reprojection error above the threshold are
 removed one at a time (worst first) and the point re-triangulated; a point needs a triangulation
-angle of at least ``min_tri_angle_deg`` and ``min_track_length`` observations.
+angle of at least ``min_tri_angle_deg`` and ``min_track_length`` observations (3: no two-view tracks), or
+2 through an image that the longer tracks observe fewer than ``short_tracks_below_observations`` times.
 
 Entry points: :func:`verify_matches_with_poses`, :func:`build_tracks`, :func:`triangulate_tracks`.
 """
@@ -27,7 +28,15 @@ from prago_cli.types import CameraSpec
 class TriangulationConfig:
     max_reproj_error_px: float = 4.0  # observations reprojecting further are removed
     min_tri_angle_deg: float = 1.5  # the widest pair of rays of a point must exceed this
-    min_track_length: int = 2
+    # points seen in fewer images are left out, as COLMAP's mapper leaves two-view tracks out of its triangulation and
+    # GLOMAP out of its bundle adjustment: a wrong match in a two-view track has nothing to contradict it, and
+    # `colmap bundle_adjuster`'s squared loss then weighs it fully. Measured (docs/benchmarks.md, issue #20): 3
+    # against 2 lowers colmap bundle_adjuster's median error on prago's output on 5 of the 6 bench sets
+    min_track_length: int = 3
+    # ... except through an image that the longer points observe fewer than this many times: its shorter tracks
+    # (down to 2) are kept, so that no image of a model is left with too few observations to hold its pose
+    # (0: never)
+    short_tracks_below_observations: int = 100
     reverify_all_pairs: bool = True  # re-verify putative matches of all pairs with the global poses
     max_epipolar_error_px: float = 2.0  # Sampson distance for re-verified matches
 
@@ -146,8 +155,9 @@ def triangulate_tracks(
     posed = np.zeros(max([len(keypoints)] + [int(t[:, 0].max()) + 1 for t in tracks]), dtype=bool)
     posed[list(cam_from_world)] = True
     pending = [t if posed[t[:, 0]].all() else t[posed[t[:, 0]]] for t in tracks]
+    shortest = 2 if cfg.short_tracks_below_observations > 0 else max(2, cfg.min_track_length)
     for _round in range(4):
-        pending = [t for t in pending if len(t) >= max(2, cfg.min_track_length)]
+        pending = [t for t in pending if len(t) >= shortest]
         if not pending:
             break
         retry: list[np.ndarray] = []
@@ -188,4 +198,20 @@ def triangulate_tracks(
         pending = retry
     if not pts:
         return np.zeros((0, 3)), [], np.zeros(0)
-    return np.array(pts), kept, np.array(errs)
+    keep = _enough_views(kept, len(posed), cfg)
+    if not keep.any():
+        return np.zeros((0, 3)), [], np.zeros(0)
+    return np.array(pts)[keep], [t for t, k in zip(kept, keep) if k], np.array(errs)[keep]
+
+
+def _enough_views(tracks: list[np.ndarray], num_images: int, cfg: TriangulationConfig) -> np.ndarray:
+    """(P,) bool: the triangulated tracks of ``min_track_length`` observations or more, and the shorter ones through
+    an image that those observe fewer than ``short_tracks_below_observations`` times."""
+    lengths = np.array([len(t) for t in tracks])
+    long = lengths >= cfg.min_track_length
+    if long.all() or cfg.short_tracks_below_observations <= 0:
+        return long
+    seen = np.bincount(np.concatenate([t[:, 0] for t, ok in zip(tracks, long) if ok] or [np.zeros(0, np.int64)]).astype(np.int64),
+                       minlength=num_images)
+    few = seen < cfg.short_tracks_below_observations
+    return long | np.array([bool(few[t[:, 0]].any()) for t in tracks])
