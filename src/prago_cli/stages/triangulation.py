@@ -30,8 +30,9 @@ class TriangulationConfig:
     min_tri_angle_deg: float = 1.5  # the widest pair of rays of a point must exceed this
     # points seen in fewer images are left out, as COLMAP's mapper leaves two-view tracks out of its triangulation and
     # GLOMAP out of its bundle adjustment: a wrong match in a two-view track has nothing to contradict it, and
-    # `colmap bundle_adjuster`'s squared loss then weighs it fully. Measured (docs/benchmarks.md, issue #20): 3
-    # against 2 lowers colmap bundle_adjuster's median error on prago's output on 5 of the 6 bench sets
+    # `colmap bundle_adjuster`'s squared loss then weighs it fully. Measured (bench/bench_ba.py, docs/benchmarks.md,
+    # issue #20): 3 against 2 lowers the median rotation error of colmap bundle_adjuster on prago's output and of
+    # --bundle-adjust on all 6 bench sets (fountain 0.035 -> 0.027 and 0.025 -> 0.024 deg)
     min_track_length: int = 3
     # ... except through an image that the longer points observe fewer than this many times: its shorter tracks
     # (down to 2) are kept, so that no image of a model is left with too few observations to hold its pose
