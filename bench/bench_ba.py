@@ -1,12 +1,13 @@
 """Bundle adjustment from prago's start against COLMAP's global mapper with its own bundle adjustment (issue #20).
 
     python bench/bench_ba.py [--sets tum fountain fountain_sizes templeRing dtu_scan65 ethiopianHead]
-                             [--limit N] [--per-scene 5] [--json FILE]
+                             [--limit N] [--per-scene 5] [--prago-args "--set K=V ..."] [--json FILE]
     python bench/bench_ba.py --from-ground-truth [--sets tum fountain]   # after a run of the first form
 
 Per graph (known intrinsics, the same images for every pipeline), each a fresh process:
-- ``prago init``: ``prago run`` (defaults);
-- ``prago --bundle-adjust``: ``prago run --bundle-adjust``;
+- ``prago init``: ``prago run`` (defaults, or with ``--prago-args``: for instance ``--set
+  triangulation.min_track_length=2``, the tracks written before 2026-12-24's sixth session);
+- ``prago --bundle-adjust``: ``prago run --bundle-adjust`` (with the same ``--prago-args``);
 - ``colmap bundle_adjuster`` on ``prago init``'s ``OUT/0`` (Debian's COLMAP 3.8, intrinsics fixed:
   ``--BundleAdjustment.refine_focal_length 0 --BundleAdjustment.refine_extra_params 0``, as ``prago run`` prints);
 - ``GLOMAP + BA``: pycolmap's ``extract_features`` + ``match_exhaustive`` + ``global_mapping`` with its bundle
@@ -78,11 +79,12 @@ def colmap_bundle_adjuster(src: Path, dst: Path) -> bool:
     return proc.returncode == 0
 
 
-def run_graph(images: Path, boxes: Path, gt: Path, names: list[str], model: str, params: str, work: Path) -> dict:
+def run_graph(images: Path, boxes: Path, gt: Path, names: list[str], model: str, params: str, work: Path,
+              prago_args: list[str] = ()) -> dict:
     out = {}
-    r = prago_process(images, boxes, work / "init", model, params, [])
+    r = prago_process(images, boxes, work / "init", model, params, list(prago_args))
     out["prago init"] = score(gt, work / "init", names) if "error" not in r else {"registered": 0.0}
-    r = prago_process(images, boxes, work / "ba", model, params, ["--bundle-adjust"])
+    r = prago_process(images, boxes, work / "ba", model, params, [*prago_args, "--bundle-adjust"])
     out["prago --bundle-adjust"] = score(gt, work / "ba", names) if "error" not in r else {"registered": 0.0}
     ok = (work / "init" / "0").is_dir() and colmap_bundle_adjuster(work / "init" / "0", work / "colmap_ba" / "0")
     out["colmap bundle_adjuster"] = score(gt, work / "colmap_ba", names) if ok else {"registered": 0.0}
@@ -196,6 +198,7 @@ def main() -> None:
     ap.add_argument("--per-scene", type=int, default=5, help="graphs per real_train scene")
     ap.add_argument("--workdir", type=Path, default=ROOT / ".bench_cache" / "ba")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--prago-args", default="", help="more arguments for both prago runs (split on spaces)")
     ap.add_argument("--from-ground-truth", action="store_true", help="BA of prago init's tracks started at the ground truth")
     args = ap.parse_args()
     if not SHARED_DATA.is_dir():
@@ -217,7 +220,7 @@ def main() -> None:
         for gid, names in graphs:
             work = args.workdir / set_name / gid
             images = link_subset(ds / "images", names, work / "images")
-            rows.append(run_graph(images, boxes, ds / "gt", names, model, params_s, work))
+            rows.append(run_graph(images, boxes, ds / "gt", names, model, params_s, work, args.prago_args.split()))
             print(f"{set_name} {gid}: " + "  ".join(f"{p} {rows[-1][p].get('rot_deg', float('nan')):.3f}" for p in PIPELINES),
                   file=sys.stderr, flush=True)
         raw[set_name] = rows
