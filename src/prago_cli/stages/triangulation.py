@@ -212,7 +212,7 @@ def _enough_views(tracks: list[np.ndarray], num_images: int, cfg: TriangulationC
     long = lengths >= cfg.min_track_length
     if long.all() or cfg.short_tracks_below_observations <= 0:
         return long
-    seen = np.bincount(np.concatenate([t[:, 0] for t, ok in zip(tracks, long) if ok] or [np.zeros(0, np.int64)]).astype(np.int64),
-                       minlength=num_images)
-    few = seen < cfg.short_tracks_below_observations
-    return long | np.array([bool(few[t[:, 0]].any()) for t in tracks])
+    image = np.concatenate([t[:, 0] for t in tracks]).astype(np.int64)  # every observation's image
+    track = np.repeat(np.arange(len(tracks)), lengths)  # and its track
+    few = np.bincount(image[long[track]], minlength=num_images) < cfg.short_tracks_below_observations
+    return long | (np.bincount(track, weights=few[image], minlength=len(tracks)) > 0)
