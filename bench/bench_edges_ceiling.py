@@ -76,6 +76,13 @@ def judged(ev, gt) -> tuple[dict, list[int]]:
     return out, part
 
 
+def by_class(cls: dict[str, list[float]]) -> dict:
+    """Per camera class: its cameras, their mean rotation error (deg) and their share of the summed error."""
+    total = sum(sum(x) for x in cls.values())
+    return {c: {"cameras": len(cls[c]), "mean_deg": float(np.mean(cls[c])) if cls[c] else None,
+                "share_of_error": float(sum(cls[c]) / total) if total else 0.0} for c in CLASSES}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--graphs", type=Path, required=True)
@@ -129,9 +136,7 @@ def main() -> int:
                 e = 180.0 if e is None else e
                 cls[CLASSES[2 * (1 - part[k]) + (e > WRONG_DEG)]].append(e)
         out["per_scene"][name] = {v: summary(rows[v], rows["classical"]) for v in VARIANTS}
-        total = sum(sum(x) for x in cls.values())
-        out["per_scene"][name]["error_by_camera_class"] = {c: {"cameras": len(cls[c]), "mean_deg": float(np.mean(cls[c])) if cls[c] else None,
-                                                               "share_of_error": float(sum(cls[c]) / total) if total else 0.0} for c in CLASSES}
+        out["per_scene"][name]["error_by_camera_class"] = by_class(cls)
         for v in VARIANTS:
             pooled[v] += rows[v]
             _print_row(name, v, out["per_scene"][name][v], out["per_scene"][name]["classical"])
@@ -141,9 +146,7 @@ def main() -> int:
     out["pooled"] = {v: summary(pooled[v], pooled["classical"]) for v in VARIANTS}
     for v in VARIANTS:
         _print_row("pooled (real_train)" if args.dev_graphs is None else "pooled", v, out["pooled"][v], out["pooled"]["classical"])
-    total = sum(sum(x) for x in pooled_cls.values())
-    out["pooled"]["error_by_camera_class"] = {c: {"cameras": len(pooled_cls[c]), "mean_deg": float(np.mean(pooled_cls[c])) if pooled_cls[c] else None,
-                                                  "share_of_error": float(sum(pooled_cls[c]) / total) if total else 0.0} for c in CLASSES}
+    out["pooled"]["error_by_camera_class"] = by_class(pooled_cls)
     lines.append(("pooled", out["pooled"]["error_by_camera_class"]))
     print()
     print("| scene | " + " | ".join(f"{c}: cameras, mean, share" for c in CLASSES) + " |")
