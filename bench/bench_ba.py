@@ -1,7 +1,7 @@
 """Bundle adjustment from prago's start against COLMAP's global mapper with its own bundle adjustment (issue #20).
 
     python bench/bench_ba.py [--sets tum fountain fountain_sizes templeRing dtu_scan65 ethiopianHead]
-                             [--limit N] [--per-scene 5] [--prago-args "--set K=V ..."] [--json FILE]
+                             [--limit N] [--per-scene 5] [--prago-args "--set K=V ..."] [--json FILE] [--reuse]
     python bench/bench_ba.py --from-ground-truth [--sets tum fountain]   # after a run of the first form
 
 Per graph (known intrinsics, the same images for every pipeline), each a fresh process:
@@ -10,6 +10,8 @@ Per graph (known intrinsics, the same images for every pipeline), each a fresh p
 - ``prago --bundle-adjust``: ``prago run --bundle-adjust`` (with the same ``--prago-args``);
 - ``colmap bundle_adjuster`` on ``prago init``'s ``OUT/0`` (Debian's COLMAP 3.8, intrinsics fixed:
   ``--BundleAdjustment.refine_focal_length 0 --BundleAdjustment.refine_extra_params 0``, as ``prago run`` prints);
+- ``colmap bundle_adjuster, --clean-tracks``: the same on ``prago run --clean-tracks``'s ``OUT/0`` (prago's poses,
+  with the tracks that ``--bundle-adjust`` keeps);
 - ``GLOMAP + BA``: pycolmap's ``extract_features`` + ``match_exhaustive`` + ``global_mapping`` with its bundle
   adjustment and retriangulation (``_glomap_process.py --ba``).
 Reported per pipeline: mean rotation error and mean camera-centre error of the graph (``prago eval``'s, after the
@@ -44,7 +46,7 @@ from bench_vs_glomap import glomap_process, prago_process  # noqa: E402
 
 from prago_cli.evaluation import evaluate_model_dir, find_models  # noqa: E402
 
-PIPELINES = ("prago init", "prago --bundle-adjust", "colmap bundle_adjuster", "GLOMAP + BA")
+PIPELINES = ("prago init", "prago --bundle-adjust", "colmap bundle_adjuster", "colmap bundle_adjuster, --clean-tracks", "GLOMAP + BA")
 
 
 def model_stats(model_dir: Path) -> dict:
@@ -80,15 +82,28 @@ def colmap_bundle_adjuster(src: Path, dst: Path) -> bool:
 
 
 def run_graph(images: Path, boxes: Path, gt: Path, names: list[str], model: str, params: str, work: Path,
-              prago_args: list[str] = ()) -> dict:
+              prago_args: list[str] = (), reuse: bool = False) -> dict:
+    """Every pipeline on one graph. ``reuse``: a pipeline whose output is already in ``work`` (a previous run of this
+    bench, same code) is scored again, not run again."""
     out = {}
-    r = prago_process(images, boxes, work / "init", model, params, list(prago_args))
-    out["prago init"] = score(gt, work / "init", names) if "error" not in r else {"registered": 0.0}
-    r = prago_process(images, boxes, work / "ba", model, params, [*prago_args, "--bundle-adjust"])
-    out["prago --bundle-adjust"] = score(gt, work / "ba", names) if "error" not in r else {"registered": 0.0}
-    ok = (work / "init" / "0").is_dir() and colmap_bundle_adjuster(work / "init" / "0", work / "colmap_ba" / "0")
-    out["colmap bundle_adjuster"] = score(gt, work / "colmap_ba", names) if ok else {"registered": 0.0}
-    g = glomap_process(images, work / "glomap", model, params, ba=True)
+
+    def prago(sub: str, extra: list[str]) -> dict:
+        done = reuse and (work / sub / "prago_run.json").is_file()
+        r = {} if done else prago_process(images, boxes, work / sub, model, params, [*prago_args, *extra])
+        return score(gt, work / sub, names) if "error" not in r else {"registered": 0.0}
+
+    def colmap_ba(src: str, dst: str) -> dict:
+        done = reuse and (work / dst / "0" / "images.bin").is_file()
+        ok = done or ((work / src / "0").is_dir() and colmap_bundle_adjuster(work / src / "0", work / dst / "0"))
+        return score(gt, work / dst, names) if ok else {"registered": 0.0}
+
+    out["prago init"] = prago("init", [])
+    out["prago --bundle-adjust"] = prago("ba", ["--bundle-adjust"])
+    out["colmap bundle_adjuster"] = colmap_ba("init", "colmap_ba")
+    prago("clean", ["--clean-tracks"])
+    out["colmap bundle_adjuster, --clean-tracks"] = colmap_ba("clean", "colmap_ba_clean")
+    done = reuse and (work / "glomap" / "sparse").is_dir()
+    g = {} if done else glomap_process(images, work / "glomap", model, params, ba=True)
     out["GLOMAP + BA"] = score(gt, work / "glomap" / "sparse", names) if "error" not in g else {"registered": 0.0}
     return out
 
@@ -129,6 +144,8 @@ def summarise(name: str, rows: list[dict]) -> dict:
         s["ratio_pos"] = s["prago --bundle-adjust|pos"] / s["GLOMAP + BA|pos"]
         c = s["colmap bundle_adjuster|rot_deg"]
         s["colmap_vs_ba_rot"] = None if c is None else c / s["prago --bundle-adjust|rot_deg"]
+        c = s["colmap bundle_adjuster, --clean-tracks|rot_deg"]
+        s["colmap_clean_vs_ba_rot"] = None if c is None else c / s["prago --bundle-adjust|rot_deg"]
         s["ba_worse"] = sum(1 for r in both if r["prago --bundle-adjust"]["rot_deg"] > r["prago init"]["rot_deg"])
     return s
 
@@ -142,12 +159,13 @@ def print_tables(summaries: list[dict]) -> None:
             print(f"| {s['set']} | {s['graphs']} ({s['both_register']}) | {p} | {f(s[p + '|rot_deg'])} | {f(s[p + '|pos'], 4)} "
                   f"| {f(s[p + '|track_length'], 2)} | {f(s[p + '|observations'], 0)} | {f(s[p + '|reproj_px'], 3)} |")
     print()
-    print("| set | prago --bundle-adjust / GLOMAP + BA: rotation | centre | colmap bundle_adjuster / --bundle-adjust: rotation | --bundle-adjust worse than its start |")
-    print("|---|---|---|---|---|")
+    print("| set | prago --bundle-adjust / GLOMAP + BA: rotation | centre | colmap bundle_adjuster / --bundle-adjust: rotation "
+          "| the same from --clean-tracks | --bundle-adjust worse than its start |")
+    print("|---|---|---|---|---|---|")
     for s in summaries:
         if s["both_register"]:
             print(f"| {s['set']} | {f(s['ratio_rot'], 2)}x | {f(s['ratio_pos'], 2)}x | {f(s['colmap_vs_ba_rot'], 2)}x "
-                  f"| {s['ba_worse']} of {s['both_register']} |")
+                  f"| {f(s.get('colmap_clean_vs_ba_rot'), 2)}x | {s['ba_worse']} of {s['both_register']} |")
 
 
 def ba_from_ground_truth(set_name: str, args) -> list[tuple[str, float, float]]:
@@ -200,6 +218,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--prago-args", default="", help="more arguments for both prago runs (split on spaces)")
     ap.add_argument("--from-ground-truth", action="store_true", help="BA of prago init's tracks started at the ground truth")
+    ap.add_argument("--reuse", action="store_true", help="score the outputs already in --workdir (a previous run, same code) instead of running them again")
     args = ap.parse_args()
     if not SHARED_DATA.is_dir():
         raise SystemExit(f"bench: {SHARED_DATA} is absent (../shared/data is not part of this repository); nothing measured")
@@ -220,7 +239,7 @@ def main() -> None:
         for gid, names in graphs:
             work = args.workdir / set_name / gid
             images = link_subset(ds / "images", names, work / "images")
-            rows.append(run_graph(images, boxes, ds / "gt", names, model, params_s, work, args.prago_args.split()))
+            rows.append(run_graph(images, boxes, ds / "gt", names, model, params_s, work, args.prago_args.split(), args.reuse))
             print(f"{set_name} {gid}: " + "  ".join(f"{p} {rows[-1][p].get('rot_deg', float('nan')):.3f}" for p in PIPELINES),
                   file=sys.stderr, flush=True)
         raw[set_name] = rows

@@ -355,6 +355,9 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
     if cfg.bundle_adjust.enabled:
         with timer.stage("bundle_adjustment"):
             models, cameras = _bundle_adjust(models, images, ev, cfg)
+    elif cfg.bundle_adjust.clean_tracks:
+        with timer.stage("clean_tracks"):
+            models = _clean_tracks(models, images, ev, cfg)
     models.sort(key=lambda m: (-len(m.image_ids), m.image_ids[0]))
     warnings += _rough_warnings(models, images, cfg) + _confidence_warnings(models, images)
     _final_counts(counts, models, timer, loader.handle, t_start)
@@ -669,6 +672,26 @@ def _bundle_adjust(models: list[ModelResult], images: list[ImageInfo], ev: Evide
             m = ModelResult(m.image_ids, m.cam_from_world, xyz, _track_colours(kept, features), errors, kept, m.edges, dict(m.stats), dict(m.confidence))
         out.append(m)
     return out, cameras
+
+
+def _clean_tracks(models: list[ModelResult], images: list[ImageInfo], ev: Evidence, cfg: RunConfig) -> list[ModelResult]:
+    """``--clean-tracks``: each model's own poses with the tracks that ``--bundle-adjust`` ends with (its robust
+    round, filters and re-triangulation), their points triangulated again with those poses. ``colmap
+    bundle_adjuster`` from this model reaches what ``--bundle-adjust`` reaches (docs/benchmarks.md)."""
+    from prago_cli.stages.triangulation import triangulate_fixed_tracks
+
+    adjusted, _ = _bundle_adjust(models, images, ev, cfg)
+    out = []
+    for m, a in zip(models, adjusted):
+        poses = {k: m.cam_from_world[k] for k in m.image_ids}
+        xyz, kept, errors = triangulate_fixed_tracks(a.tracks, ev.cameras, [f.keypoints for f in ev.features], ev.normalised, poses)
+        stats = dict(m.stats)
+        stats.update(num_points3D=int(len(xyz)), clean_tracks=True,
+                     clean_tracks_points_behind=int(len(a.tracks) - len(kept)),
+                     ba_mean_reprojection_error_after_px=a.stats.get("ba_mean_reprojection_error_after_px"))
+        out.append(ModelResult(m.image_ids, m.cam_from_world, xyz, _track_colours(kept, ev.features), errors, kept, m.edges, stats,
+                               dict(m.confidence)))
+    return out
 
 
 def _counts(images: list[ImageInfo], active: list[int], features, matches, pairs, graph) -> dict:

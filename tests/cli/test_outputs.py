@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
@@ -287,3 +288,26 @@ def test_a_signal_wrapped_by_a_library_still_ends_as_the_signal(kind, code, caps
     with pytest.raises(SystemExit) as ex:  # the same chain without a signal is an internal error
         fail(_wrapped(ValueError("no")))
     assert ex.value.code == 1
+
+
+def test_clean_tracks_write_the_poses_of_a_plain_run_and_the_tracks_of_a_bundle_adjusted_one(tmp_path):
+    import prago_cli
+    from prago_cli.config import RunConfig
+
+    cams = {"camera_model": "PINHOLE", "camera_params": (535.4, 539.2, 320.1, 247.6)}
+    recs = {}
+    for name, ba in (("plain", {}), ("ba", {"enabled": True}), ("clean", {"clean_tracks": True})):
+        prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", RunConfig(seed=0).replace(cameras=cams, bundle_adjust=ba)).write(tmp_path / name)
+        recs[name] = pycolmap.Reconstruction(str(tmp_path / name / "0"))
+
+    def poses(rec):
+        return {im.name: im.cam_from_world().matrix() for im in rec.images.values()}
+
+    def tracks(rec):
+        return sorted(tuple(sorted((rec.images[e.image_id].name, e.point2D_idx) for e in p.track.elements)) for p in rec.points3D.values())
+
+    plain, ba, clean = (poses(recs[k]) for k in ("plain", "ba", "clean"))
+    assert all(np.array_equal(plain[n], clean[n]) for n in plain)  # the initialisation's poses
+    assert not all(np.allclose(plain[n], ba[n], atol=1e-6) for n in plain)
+    assert tracks(recs["clean"]) == tracks(recs["ba"])  # the adjusted run's tracks
+    assert tracks(recs["clean"]) != tracks(recs["plain"])

@@ -1,4 +1,5 @@
-"""``prago train-confidence``'s training: Platt scaling on out-of-fold logits, ensembles, determinism."""
+"""``prago train-confidence``'s training: Platt scaling on out-of-fold logits, the linear member and its blend,
+ensembles, determinism."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from prago_cli.lab.confidence_train import (ConfidenceTrainConfig, Sample, calibration_split, export_arrays, fit_platt,  # noqa: E402
-                                            leave_one_scene_out, train)
+from prago_cli.lab.confidence_train import (ConfidenceTrainConfig, Sample, calibration_split, choose_blend, export_arrays,  # noqa: E402
+                                            fit_linear, fit_platt, leave_one_scene_out, linear_logits, train)
 from prago_cli.stages.confidence import EDGE_FEATURES, NODE_FEATURES, ConfidenceInputs, ConfidenceParams, predict  # noqa: E402
 
 
@@ -62,3 +63,63 @@ def test_leave_one_scene_out_never_trains_on_the_held_out_group():
     test_s, pred = folds["dino"]
     assert {s.scene for s in test_s} == {"dino", "dinoRing"} and len(pred) == sum(len(s.label) for s in test_s)
     assert any("fold dino: 8 training models, 8 held out" in m for m in seen)
+
+
+def test_linear_member_recovers_a_known_logistic_regression():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(4000, NODE_FEATURES)).astype(np.float32)
+    w_true = np.zeros(NODE_FEATURES)
+    w_true[[0, 3]] = [2.0, -1.0]
+    y = (rng.random(len(x)) < 1.0 / (1.0 + np.exp(-(x @ w_true + 0.5)))).astype(np.float32)
+    s = Sample("a", "g", x, np.zeros((0, 2), np.int64), np.zeros((0, EDGE_FEATURES), np.float32), y, np.where(y > 0, 1.0, 10.0))
+    mean, std = np.zeros(NODE_FEATURES), np.ones(NODE_FEATURES)
+    w, b = fit_linear([s], 1e-6, mean, std)
+    assert np.abs(w - w_true).max() < 0.2 and abs(b - 0.5) < 0.15
+    assert np.allclose(linear_logits([s], w, b, mean, std), x @ w + b)
+    w2, b2 = fit_linear([s], 1e-6, mean, std)
+    assert np.array_equal(w, w2) and b == b2
+    w3, _ = fit_linear([s], 1.0, mean, std)  # the penalty shrinks the weights
+    assert np.abs(w3).sum() < 0.5 * np.abs(w).sum()
+
+
+def test_blend_goes_to_the_member_whose_logits_are_right():
+    rng = np.random.default_rng(2)
+    truth = [rng.normal(scale=2.0, size=3000) for _ in range(3)]
+    y = [(rng.random(t.shape) < 1.0 / (1.0 + np.exp(-t))).astype(float) for t in truth]
+    noise = [rng.normal(scale=2.0, size=t.shape) for t in truth]
+    assert choose_blend(truth, noise, y) == 1.0
+    assert choose_blend(noise, truth, y) == 0.0
+    over = [3.0 * t for t in truth]  # both rank alike; the overconfident one gets the smaller share
+    assert choose_blend(over, truth, y) < 0.5 < choose_blend(truth, over, y)
+
+
+def test_linear_member_is_trained_blended_and_exported():
+    samples = _samples()
+    cfg = ConfidenceTrainConfig(hidden=4, rounds=1, epochs=3, batch_graphs=8, members=2, calibration_folds=2, linear_l2=1e-3,
+                                platt=False)
+    seen = []
+    net = train(samples, cfg, log=seen.append)
+    blend = float(net.blend)
+    assert any(f"linear member: blend {blend:.1f}" in m for m in seen)
+    assert float(net.cal_a) == 1.0 and float(net.cal_b) == 0.0  # no Platt scaling asked for
+    if blend == 1.0:
+        pytest.skip("the blend kept the network alone on this toy data")
+    arrays = export_arrays(net)
+    assert {"lin_w", "lin_b", "lin_mean", "lin_std", "blend"} <= set(arrays)
+    again = export_arrays(train(samples, cfg))
+    assert arrays.keys() == again.keys() and all(np.array_equal(arrays[k], again[k]) for k in arrays)
+    s = samples[0]
+    x, ei, ex = (torch.from_numpy(a) for a in (s.node_x, s.edge_index, s.edge_x))
+    with torch.no_grad():
+        ref = net(x, ei, ex).numpy()
+        net_only = torch.sigmoid(sum(m.logits(x, ei, ex) for m in net.members) / 2.0).numpy()
+        scripted = torch.jit.script(net)(x, ei, ex).numpy()
+    assert not np.allclose(ref, net_only, atol=1e-4)  # the linear member counts
+    assert np.allclose(scripted, ref, atol=1e-7)
+    got = predict(ConfidenceParams(arrays), ConfidenceInputs(s.node_x, s.edge_index, s.edge_x))
+    assert np.allclose(got, ref, atol=1e-6)
+
+
+def test_linear_member_needs_folds_to_choose_its_blend():
+    with pytest.raises(ValueError, match="calibration_folds"):
+        train(_samples(per=2), ConfidenceTrainConfig(hidden=4, rounds=1, epochs=1, linear_l2=1e-3))

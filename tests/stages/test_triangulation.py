@@ -10,6 +10,7 @@ from prago_cli.stages.triangulation import (
     TriangulationConfig,
     build_tracks,
     sampson_error_px,
+    triangulate_fixed_tracks,
     triangulate_tracks,
     verify_matches_with_poses,
 )
@@ -121,6 +122,30 @@ def test_triangulate_removes_an_outlier_observation(exact):
     np.testing.assert_array_equal(kept[0], np.delete(track, 2, axis=0))
     np.testing.assert_allclose(X[0], scene.points[pids[k]], atol=1e-8)
     assert err[0] < 1e-6
+
+
+def test_fixed_tracks_keep_every_observation(exact):
+    """``--clean-tracks``: the tracks are given; an outlier stays (it was chosen elsewhere), only the poses'
+    images count, and the points are exact where the observations are."""
+    scene, _, tracks, pids, keypoints, normalised, poses = exact
+    k = next(n for n, t in enumerate(tracks) if len(t) == 5)
+    kps = [p.copy() for p in keypoints]
+    cam, kp = tracks[k][2]
+    kps[cam][kp] += [30.0, -25.0]
+    norm = [normalise_keypoints(scene.camera, p) for p in kps]
+    X, kept, err = triangulate_fixed_tracks(tracks, scene.cameras, kps, norm, poses)
+    assert len(kept) == len(tracks) and sum(map(len, kept)) == sum(map(len, tracks))
+    back = {t.tobytes(): n for n, t in enumerate(kept)}
+    n = back[tracks[k].tobytes()]
+    assert err[n] > 1.0  # the outlier is kept, and shows in the point's error
+    others = [m for t, m in back.items() if m != n]
+    pid = np.array([sf_pid(exact, kept[m]) for m in others])
+    np.testing.assert_allclose(X[others], scene.points[pid], atol=1e-8)
+    assert err[others].max() < 1e-6
+    # an image without a pose: its observations go, and tracks left with one observation
+    X2, kept2, _ = triangulate_fixed_tracks(tracks, scene.cameras, keypoints, normalised, {c: poses[c] for c in (0, 1)})
+    assert all(set(t[:, 0]) == {0, 1} for t in kept2)
+    assert len(kept2) == sum(1 for t in tracks if {0, 1} <= set(t[:, 0].tolist()))
 
 
 def test_triangulate_rejects_points_behind_the_cameras():

@@ -70,6 +70,9 @@ def main() -> None:
 @click.option("--features", "feature_method", type=click.Choice(["auto", "sift", "asift"]), default="auto", show_default=True, help="Local features: SIFT, then affine-simulated SIFT for the pairs between the parts of the view graph that SIFT leaves apart (auto); SIFT alone; or affine-simulated SIFT everywhere (more matches between views far apart; slower, less precise).")
 @click.option("--max-features", type=click.IntRange(100), default=None, help="Strongest detections kept per image  [default: 8000 for sift and auto's SIFT pass, 4000 for asift]")
 @click.option("--bundle-adjust", is_flag=True, help="Refine each model with pycolmap's bundle adjustment before writing it.")
+@click.option("--clean-tracks", is_flag=True,
+              help="Write prago's own poses with the tracks that --bundle-adjust keeps (it runs the adjustment to choose them), "
+                   "so that colmap bundle_adjuster from them reaches what --bundle-adjust reaches.")
 @click.option("--database", type=click.Path(path_type=Path), default=None, help="Also write a COLMAP database (keypoints, matches, two-view geometries) here.")
 @click.option("--output-format", type=click.Choice(["bin", "txt"]), default="bin", show_default=True, help="COLMAP model format.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed: runs with the same inputs and seed give the same output.")
@@ -145,6 +148,7 @@ _OPTION_FIELDS = {
     "min_box_matches": [("box_association", "min_box_matches")], "attach_min_inliers": [("view_graph", "attach_min_inliers")],
     "keypoints": [("two_view", "keypoints")], "rotation_averaging": [("rotation", "method")], "refine": [("networks", "refine")],
     "weights_dir": [("networks", "weights_dir")], "bundle_adjust": [("bundle_adjust", "enabled")],
+    "clean_tracks": [("bundle_adjust", "clean_tracks")],
     "pairs": [("pairs", "method"), ("pairs", "file")],
 }
 

@@ -41,6 +41,15 @@ class ConfidenceTrainConfig:
     # Platt scaling of the ensemble's logit, fitted on out-of-fold logits: the training scene groups dealt into this
     # many folds, each predicted by a model trained on the others (0: none)
     calibration_folds: int = 0
+    # a linear member: a logistic regression on the standardised node inputs (L2 penalty ``linear_l2``; 0: none),
+    # blended with the networks' mean logit as ``blend * network + (1 - blend) * linear``. ``blend`` is chosen on
+    # the out-of-fold logits of ``calibration_folds`` folds (the grid 0, 0.1, ..., 1; the lowest mean per-fold log
+    # loss), so it needs ``calibration_folds`` >= 2. The network ranks cameras better inside a scene, the regression
+    # carries its calibration to a new scene better (docs/benchmarks.md).
+    linear_l2: float = 0.0
+    # Platt scaling after the blend (with ``calibration_folds`` >= 2); without a linear member it is the only use
+    # of the folds
+    platt: bool = True
     # scene groups that must stay on one side of a split (dinoRing's views are near-duplicates of dino's)
     groups: dict[str, str] = field(default_factory=lambda: {"dinoRing": "dino"})
 
@@ -125,7 +134,9 @@ class ConfidenceNet(nn.Module):
 
 
 class ConfidenceEnsemble(nn.Module):
-    """The exported model: the mean of its members' logits, then ``cal_a * logit + cal_b``, through a sigmoid.
+    """The exported model: the mean of its members' logits, blended with a linear member's logit
+    (``blend * mean + (1 - blend) * linear``; ``blend`` 1 when there is none), then ``cal_a * logit + cal_b``,
+    through a sigmoid.
 
     forward(node_x (N, F) float32, edge_index (E, 2) int64 with i < j, edge_x (E, G) float32) -> (N,) float32
     (the contract of :class:`ConfidenceNet`)."""
@@ -135,12 +146,21 @@ class ConfidenceEnsemble(nn.Module):
         self.members = nn.ModuleList(members)
         self.register_buffer("cal_a", torch.ones(()))
         self.register_buffer("cal_b", torch.zeros(()))
+        # the linear member: logit ((node_x - lin_mean) / lin_std) @ lin_w + lin_b, weighted 1 - blend
+        self.register_buffer("lin_w", torch.zeros(NODE_FEATURES))
+        self.register_buffer("lin_b", torch.zeros(()))
+        self.register_buffer("lin_mean", torch.zeros(NODE_FEATURES))
+        self.register_buffer("lin_std", torch.ones(NODE_FEATURES))
+        self.register_buffer("blend", torch.ones(()))
 
     def logits(self, node_x: torch.Tensor, edge_index: torch.Tensor, edge_x: torch.Tensor) -> torch.Tensor:
         out = torch.zeros(node_x.shape[0], dtype=node_x.dtype)
         for m in self.members:
             out = out + m.logits(node_x, edge_index, edge_x)
-        return self.cal_a * (out / float(len(self.members))) + self.cal_b
+        z = out / float(len(self.members))
+        lin = ((node_x - self.lin_mean) / self.lin_std) @ self.lin_w + self.lin_b
+        z = self.blend * z + (1.0 - self.blend) * lin
+        return self.cal_a * z + self.cal_b
 
     def forward(self, node_x: torch.Tensor, edge_index: torch.Tensor, edge_x: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.logits(node_x, edge_index, edge_x))
@@ -202,6 +222,46 @@ def _train_ensemble(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Call
     return ConfidenceEnsemble(members).eval()
 
 
+def fit_linear(samples: list[Sample], l2: float, mean_x: np.ndarray, std_x: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(w (F,), b)`` of the L2-penalised logistic regression of the labels on ``(node_x - mean_x) / std_x``
+    (Newton steps in float64 from zero, the bias unpenalised; deterministic)."""
+    X = (np.concatenate([s.node_x for s in samples]).astype(np.float64) - mean_x) / std_x
+    y = np.concatenate([s.label for s in samples]).astype(np.float64)
+    A = np.c_[X, np.ones(len(X))]
+    pen = np.full(A.shape[1], l2)
+    pen[-1] = 0.0
+    w = np.zeros(A.shape[1])
+    for _ in range(100):
+        p = 1.0 / (1.0 + np.exp(-(A @ w)))
+        grad = A.T @ (p - y) / len(y) + pen * w
+        H = (A * (p * (1.0 - p))[:, None]).T @ A / len(y) + np.diag(pen) + 1e-12 * np.eye(A.shape[1])
+        step = np.linalg.solve(H, grad)
+        w -= step
+        if np.max(np.abs(step)) < 1e-10:
+            break
+    return w[:-1], float(w[-1])
+
+
+def linear_logits(samples: list[Sample], w: np.ndarray, b: float, mean_x: np.ndarray, std_x: np.ndarray) -> np.ndarray:
+    X = (np.concatenate([s.node_x for s in samples]).astype(np.float64) - mean_x) / std_x
+    return X @ w + b
+
+
+BLEND_GRID = tuple(k / 10.0 for k in range(11))
+
+
+def choose_blend(z_net: list[np.ndarray], z_lin: list[np.ndarray], y: list[np.ndarray]) -> float:
+    """The weight ``a`` of the network's logit in ``a * net + (1 - a) * linear`` (from :data:`BLEND_GRID`) with the
+    lowest mean over folds of each fold's log loss, on out-of-fold logits (one array per fold); ties to the larger."""
+    best, best_loss = 1.0, np.inf
+    for a in sorted(BLEND_GRID, reverse=True):
+        loss = float(np.mean([np.mean(np.logaddexp(0.0, t) - yy * t) for zn, zl, yy in zip(z_net, z_lin, y)
+                              for t in [a * zn + (1.0 - a) * zl]]))
+        if loss < best_loss - 1e-12:
+            best, best_loss = a, loss
+    return best
+
+
 def fit_platt(logits: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
     """``(a, b)`` minimising the cross-entropy of ``sigmoid(a * logit + b)`` (Platt scaling; deterministic)."""
     from scipy.optimize import minimize
@@ -225,19 +285,38 @@ def calibration_split(samples: list[Sample], cfg: ConfidenceTrainConfig) -> list
 
 
 def train(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Callable[[str], None] | None = None) -> ConfidenceEnsemble:
-    """A trained :class:`ConfidenceEnsemble` of ``cfg.members`` networks (eval mode), Platt-scaled on out-of-fold
-    logits when ``cfg.calibration_folds`` >= 2 and there are at least two scene groups."""
+    """A trained :class:`ConfidenceEnsemble` of ``cfg.members`` networks (eval mode). With ``cfg.calibration_folds``
+    >= 2 and at least two scene groups, models trained on all folds but one give out-of-fold logits, on which the
+    linear member's blend is chosen (``cfg.linear_l2`` > 0) and then Platt scaling fitted (``cfg.platt``)."""
     folds = calibration_split(samples, cfg) if cfg.calibration_folds else []
-    z, y = [], []
+    if cfg.linear_l2 > 0 and not folds:
+        raise ValueError("a linear member (linear_l2 > 0) needs calibration_folds >= 2 and two scene groups to choose its blend")
+    z, zl, y = [], [], []
     for fold in folds:
         held = [s for s in samples if group_of(s.scene, cfg) in fold]
         rest = [s for s in samples if group_of(s.scene, cfg) not in fold]
         if log:
             log(f"calibration fold {'+'.join(fold)}: {len(rest)} training models")
         z.append(predict_samples(_train_ensemble(rest, cfg, None), held, logits=True))
+        if cfg.linear_l2 > 0:
+            mx, sx, _, _ = _stats(rest)
+            zl.append(linear_logits(held, *fit_linear(rest, cfg.linear_l2, mx, sx), mx, sx))
         y.append(np.concatenate([s.label for s in held]))
     net = _train_ensemble(samples, cfg, log)
-    if folds:
+    if cfg.linear_l2 > 0:
+        mx, sx, _, _ = _stats(samples)
+        w, b0 = fit_linear(samples, cfg.linear_l2, mx, sx)
+        blend = choose_blend(z, zl, y)
+        z = [blend * zn + (1.0 - blend) * zz for zn, zz in zip(z, zl)]
+        with torch.no_grad():
+            net.lin_w.copy_(torch.from_numpy(w.astype(np.float32)))
+            net.lin_b.fill_(b0)
+            net.lin_mean.copy_(torch.from_numpy(mx.astype(np.float32)))
+            net.lin_std.copy_(torch.from_numpy(sx.astype(np.float32)))
+            net.blend.fill_(blend)
+        if log:
+            log(f"linear member: blend {blend:.1f} (the network's share)")
+    if folds and cfg.platt:
         a, b = fit_platt(np.concatenate(z), np.concatenate(y))
         with torch.no_grad():
             net.cal_a.fill_(a)
@@ -272,6 +351,9 @@ def export_arrays(net) -> dict[str, np.ndarray]:
         out[key] = members[0].state_dict()[key].numpy().astype(np.float64)
     if isinstance(net, ConfidenceEnsemble) and (float(net.cal_a) != 1.0 or float(net.cal_b) != 0.0):
         out["cal_a"], out["cal_b"] = np.float64(float(net.cal_a)), np.float64(float(net.cal_b))
+    if isinstance(net, ConfidenceEnsemble) and float(net.blend) != 1.0:
+        for key in ("lin_w", "lin_b", "lin_mean", "lin_std", "blend"):
+            out[key] = getattr(net, key).detach().numpy().astype(np.float64)
     return out
 
 
@@ -357,6 +439,8 @@ def train_and_evaluate(graphs: Path, out_dir: Path, cfg: ConfidenceTrainConfig, 
             per[sc] = metrics(predict_samples(net, sub), np.concatenate([s.label for s in sub]))
         result["dev_graphs"] = {"file": Path(dev_graphs).name, "per_scene": per,
                                 "pooled": metrics(predict_samples(net, dev), np.concatenate([s.label for s in dev]))}
+    if cfg.linear_l2 > 0:
+        result["linear_blend"] = float(net.blend)  # the network's share of the logit
     x, ei, ex = golden_inputs(export_arrays(net))
     with torch.no_grad():
         result["golden_output"] = [round(float(v), 6) for v in net(torch.from_numpy(x), torch.from_numpy(ei), torch.from_numpy(ex))]
@@ -395,9 +479,15 @@ def card_files(info: dict) -> list[str]:
 def card(info: dict) -> str:
     """The weights card (markdown) of an export's ``confidence_v1.json``."""
     d = info["data"]
-    lines = card_head("Per-camera confidence weights (confidence_v1)",
-                      ["P(rotation error < 5 deg) for every registered image of `prago run`, a message-passing network over the view",
-                       "graph (`prago_cli.stages.confidence`; numpy at run time, `confidence_v1.pt` is the TorchScript reference)."],
+    intro = ["P(rotation error < 5 deg) for every registered image of `prago run`, a message-passing network over the view",
+             "graph (`prago_cli.stages.confidence`; numpy at run time, `confidence_v1.pt` is the TorchScript reference)."]
+    if "linear_blend" in info:
+        b = info["linear_blend"]
+        intro += ["", f"Its logit is blended with a logistic regression's on the same node inputs: {b:.1f} x the network's + {1 - b:.1f} x",
+                  f"the regression's. The share was chosen on out-of-fold logits ({info['config']['calibration_folds']} folds of the training scene",
+                  "groups, the lowest mean log loss over the folds); inside each leave-one-scene-out fold below it was chosen again,",
+                  "without the held-out group."]
+    lines = card_head("Per-camera confidence weights (confidence_v1)", intro,
                       info, f"{d['num_models']} models, {d['num_cameras']} cameras", "prago train-confidence GRAPHS -o weights --dev DEV")
     if "leave_one_scene_out" in info:
         lo = info["leave_one_scene_out"]

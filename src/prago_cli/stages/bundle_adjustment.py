@@ -33,6 +33,10 @@ class BundleAdjustConfig:
     retriangulation_rounds: int = 1  # re-triangulate all pairs with the adjusted poses, then BA again
     max_reproj_error_px: float = 4.0  # observations above this are removed between rounds
     max_iterations: int = 100
+    # without ``enabled``: run the adjustment only to choose the written tracks, and write prago's own poses with
+    # them (``prago run --clean-tracks``), so that ``colmap bundle_adjuster`` from the initialisation reaches what
+    # ``--bundle-adjust`` reaches (a squared loss on tracks a robust first round has not screened ends elsewhere)
+    clean_tracks: bool = False
 
 
 def filter_observations(

@@ -209,7 +209,9 @@ class ConfidenceParams:
     Feature scaling ``mean_x``, ``std_x`` (F,), ``mean_e``, ``std_e`` (G,), shared by the members; per member
     (prefix ``m<k>.`` in an ensemble of several, none for a single network): ``w_in`` (F, H), ``b_in`` (H,); per
     round r: ``w_msg.<r>`` (H + G, H), ``b_msg.<r>`` (H,), ``w_upd.<r>`` (2H, H), ``b_upd.<r>`` (H,); ``w_out`` (H,),
-    ``b_out`` (). Optional calibration ``cal_a``, ``cal_b`` (): ``p = sigmoid(cal_a * mean member logit + cal_b)``."""
+    ``b_out`` (). Optional linear member ``lin_w``, ``lin_mean``, ``lin_std`` (F,), ``lin_b``, ``blend`` (): the logit
+    becomes ``blend * mean member logit + (1 - blend) * (((node_x - lin_mean) / lin_std) @ lin_w + lin_b)``.
+    Optional calibration ``cal_a``, ``cal_b`` (): ``p = sigmoid(cal_a * logit + cal_b)``."""
 
     arrays: dict[str, np.ndarray]
 
@@ -250,6 +252,9 @@ def predict(params: ConfidenceParams, inputs: ConfidenceInputs) -> np.ndarray:
             h = np.maximum(np.concatenate([h, agg / deg], axis=1) @ a[f"{p}w_upd.{r}"] + a[f"{p}b_upd.{r}"], 0.0)
         logits.append(h @ a[p + "w_out"] + a[p + "b_out"])
     logit = np.mean(logits, axis=0)
+    if "blend" in a:  # the linear member
+        lin = ((inputs.node_x.astype(np.float64) - a["lin_mean"]) / a["lin_std"]) @ a["lin_w"] + a["lin_b"]
+        logit = a["blend"] * logit + (1.0 - a["blend"]) * lin
     if "cal_a" in a:
         logit = a["cal_a"] * logit + a["cal_b"]
     return 1.0 / (1.0 + np.exp(-logit))

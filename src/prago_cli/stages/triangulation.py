@@ -205,6 +205,50 @@ def triangulate_tracks(
     return np.array(pts)[keep], [t for t, k in zip(kept, keep) if k], np.array(errs)[keep]
 
 
+def triangulate_fixed_tracks(
+    tracks: list[np.ndarray],
+    cameras: list[CameraSpec],
+    keypoints: list[np.ndarray],
+    normalised: list[np.ndarray],
+    cam_from_world: dict[int, Rigid3],
+) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """Triangulate given tracks (DLT) with the poses fixed, keeping every observation: no reprojection,
+    angle or length filter, as the tracks were chosen elsewhere (``--clean-tracks``). Only points behind one of
+    their cameras are left out. Tracks through images without a pose lose those observations (and the track, under 2).
+
+    Returns (points (P, 3), tracks (P arrays (L, 2)), mean reprojection errors (P,) in pixels)."""
+    pts: list[np.ndarray] = []
+    kept: list[np.ndarray] = []
+    errs: list[float] = []
+    pycams = {k: cameras[k].to_pycolmap() for k in cam_from_world}
+    P_of = {k: np.hstack([p.R, p.t[:, None]]) for k, p in cam_from_world.items()}
+    by_len: dict[int, list[np.ndarray]] = {}
+    for t in tracks:
+        t = t[np.isin(t[:, 0], list(cam_from_world))]
+        if len(t) >= 2:
+            by_len.setdefault(len(t), []).append(t)
+    for L, group in sorted(by_len.items()):
+        G = np.stack(group)
+        P = np.stack([[P_of[int(k)] for k in tr[:, 0]] for tr in G])
+        x = np.stack([[normalised[int(k)][int(q)] for k, q in tr] for tr in G])
+        X = _dlt(P, x)
+        Xc = np.einsum("tlij,tj->tli", P[..., :3], X) + P[..., 3]
+        front = np.all(Xc[..., 2] > 1e-9, axis=1)
+        err = np.zeros((len(G), L))
+        for li in range(L):
+            for k in np.unique(G[front, li, 0]):
+                sel = front & (G[:, li, 0] == k)
+                uv = np.asarray(pycams[int(k)].img_from_cam(Xc[sel, li]))
+                err[sel, li] = np.linalg.norm(uv - keypoints[int(k)][G[sel, li, 1]], axis=1)
+        for t_idx in np.flatnonzero(front):
+            pts.append(X[t_idx])
+            kept.append(G[t_idx])
+            errs.append(float(err[t_idx].mean()))
+    if not pts:
+        return np.zeros((0, 3)), [], np.zeros(0)
+    return np.array(pts), kept, np.array(errs)
+
+
 def _enough_views(tracks: list[np.ndarray], num_images: int, cfg: TriangulationConfig) -> np.ndarray:
     """(P,) bool: the triangulated tracks of ``min_track_length`` observations or more, and the shorter ones through
     an image that those observe fewer than ``short_tracks_below_observations`` times."""
