@@ -90,3 +90,9 @@ def test_load_config_reads_a_run_record_or_a_bare_config(tmp_path):
         assert str(bad) in str(err.value)
     with pytest.raises(InputError, match="config file not found"):
         load_config(tmp_path / "missing.json")
+
+
+def test_bundle_adjust_and_clean_tracks_exclude_each_other():
+    with pytest.raises(ConfigError, match="exclude each other"):
+        RunConfig().replace(bundle_adjust={"enabled": True, "clean_tracks": True})
+    assert RunConfig().replace(bundle_adjust={"clean_tracks": True}).bundle_adjust.clean_tracks

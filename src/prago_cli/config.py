@@ -60,6 +60,9 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.seed < 0:  # numpy's generators take no negative seed
             raise ConfigError(f"seed: {self.seed} is negative; a seed is 0 or more")
+        if self.bundle_adjust.enabled and self.bundle_adjust.clean_tracks:
+            raise ConfigError("--bundle-adjust and --clean-tracks exclude each other: the first writes the adjusted poses, "
+                              "the second prago's own poses with the adjusted tracks")
 
     def to_dict(self) -> dict[str, Any]:
         return _to_jsonable(self)
