@@ -123,6 +123,26 @@ def _dlt(P: np.ndarray, x: np.ndarray) -> np.ndarray:
     return X[:, :3] / w
 
 
+def _triangulate_group(G: np.ndarray, P_of: dict, pycams: dict, keypoints: list[np.ndarray],
+                       normalised: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """DLT of T tracks of the same length L, ``G`` (T, L, 2) (image, keypoint). Returns the points (T, 3) and each
+    observation's reprojection error (T, L) in pixels, inf where the point lies behind that camera."""
+    L = G.shape[1]
+    P = np.stack([[P_of[int(k)] for k in tr[:, 0]] for tr in G])  # (T, L, 3, 4)
+    x = np.stack([[normalised[int(k)][int(q)] for k, q in tr] for tr in G])  # (T, L, 2)
+    X = _dlt(P, x)
+    Xc = np.einsum("tlij,tj->tli", P[..., :3], X) + P[..., 3]  # (T, L, 3) camera coordinates
+    depth = Xc[..., 2]
+    err = np.full(depth.shape, np.inf)
+    for li in range(L):
+        for k in np.unique(G[:, li, 0]):
+            ok = (G[:, li, 0] == k) & (depth[:, li] > 1e-9)
+            if ok.any():
+                uv = np.asarray(pycams[int(k)].img_from_cam(Xc[ok, li]))
+                err[ok, li] = np.linalg.norm(uv - keypoints[int(k)][G[ok, li, 1]], axis=1)
+    return X, err
+
+
 def triangulate_tracks(
     tracks: list[np.ndarray],
     cameras: list[CameraSpec],
@@ -167,19 +187,7 @@ def triangulate_tracks(
             by_len.setdefault(len(t), []).append(t)
         for L, group in by_len.items():
             G = np.stack(group)  # (T, L, 2)
-            P = np.stack([[P_of[int(k)] for k in tr[:, 0]] for tr in G])  # (T, L, 3, 4)
-            x = np.stack([[normalised[int(k)][int(q)] for k, q in tr] for tr in G])  # (T, L, 2)
-            X = _dlt(P, x)
-            Xc = np.einsum("tlij,tj->tli", P[..., :3], X) + P[..., 3]  # (T, L, 3) camera coordinates
-            depth = Xc[..., 2]
-            err = np.full(depth.shape, np.inf)
-            for li in range(L):
-                for k in np.unique(G[:, li, 0]):
-                    sel = G[:, li, 0] == k
-                    ok = sel & (depth[:, li] > 1e-9)
-                    if ok.any():
-                        uv = np.asarray(pycams[int(k)].img_from_cam(Xc[ok, li]))
-                        err[ok, li] = np.linalg.norm(uv - keypoints[int(k)][G[ok, li, 1]], axis=1)
+            X, err = _triangulate_group(G, P_of, pycams, keypoints, normalised)
             bad = ~np.all(err <= cfg.max_reproj_error_px, axis=1)
             for t_idx in np.flatnonzero(bad):  # drop the worst observation and try again
                 e = err[t_idx]
@@ -229,17 +237,8 @@ def triangulate_fixed_tracks(
             by_len.setdefault(len(t), []).append(t)
     for L, group in sorted(by_len.items()):
         G = np.stack(group)
-        P = np.stack([[P_of[int(k)] for k in tr[:, 0]] for tr in G])
-        x = np.stack([[normalised[int(k)][int(q)] for k, q in tr] for tr in G])
-        X = _dlt(P, x)
-        Xc = np.einsum("tlij,tj->tli", P[..., :3], X) + P[..., 3]
-        front = np.all(Xc[..., 2] > 1e-9, axis=1)
-        err = np.zeros((len(G), L))
-        for li in range(L):
-            for k in np.unique(G[front, li, 0]):
-                sel = front & (G[:, li, 0] == k)
-                uv = np.asarray(pycams[int(k)].img_from_cam(Xc[sel, li]))
-                err[sel, li] = np.linalg.norm(uv - keypoints[int(k)][G[sel, li, 1]], axis=1)
+        X, err = _triangulate_group(G, P_of, pycams, keypoints, normalised)
+        front = np.all(np.isfinite(err), axis=1)
         for t_idx in np.flatnonzero(front):
             pts.append(X[t_idx])
             kept.append(G[t_idx])
