@@ -134,3 +134,19 @@ def test_edges_on_without_weights_is_an_error_before_any_work(tmp_path):
                                     rotation={"method": "irls"})
     with pytest.raises(WeightsError, match="no edge-reliability weights"):
         prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", cfg)
+
+
+def test_bundle_adjustment_with_guessed_intrinsics_keeps_its_points(tmp_path):
+    """Without intrinsics the focal lengths are guessed and refined; the re-triangulation after the first adjustment
+    must normalise the keypoints with the refined ones (with the guesses, it once kept 1 point of 914)."""
+    from prago_cli.evaluation import evaluate_model_dir
+
+    out = prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", RunConfig(seed=0).replace(bundle_adjust={"enabled": True}))
+    stats = out.summary["models"][0]["stats"]
+    assert stats["ba_refined_intrinsics"] is True
+    rec = out.reconstructions[0]
+    assert rec.num_reg_images() == 8 and rec.num_points3D() > 500
+    assert all(abs(c.params[0] - 768.0) > 50 for c in rec.cameras.values())  # moved from the 1.2 x 640 guess
+    out.write(tmp_path / "sparse")
+    ev = evaluate_model_dir(EXAMPLE / "gt", tmp_path / "sparse", sorted(out.summary["images"]))
+    assert ev["rot_mean_deg"] < 2.0  # the guesses alone give 9.7 deg

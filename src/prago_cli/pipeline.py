@@ -668,7 +668,11 @@ def _bundle_adjust(models: list[ModelResult], images: list[ImageInfo], ev: Evide
             if r == cfg.bundle_adjust.retriangulation_rounds:
                 break
             seeds = {e: ev.pairs[e].inlier_matches for e in m.edges if e in ev.pairs}
-            xyz, kept, errors, _, _ = triangulate_model(m.image_ids, m.cam_from_world, seeds, ev.matches, cameras, features, ev.normalised, cfg)
+            # the keypoints normalised with the adjusted intrinsics (where they were refined, ev.normalised's are stale)
+            normalised = list(ev.normalised)
+            for k in m.image_ids:
+                normalised[k] = normalise_keypoints(cameras[k], features[k].keypoints)
+            xyz, kept, errors, _, _ = triangulate_model(m.image_ids, m.cam_from_world, seeds, ev.matches, cameras, features, normalised, cfg)
             m = ModelResult(m.image_ids, m.cam_from_world, xyz, _track_colours(kept, features), errors, kept, m.edges, dict(m.stats), dict(m.confidence))
         out.append(m)
     return out, cameras
