@@ -692,7 +692,7 @@ def _clean_tracks(models: list[ModelResult], images: list[ImageInfo], ev: Eviden
         stats = dict(m.stats)
         stats.update(num_points3D=int(len(xyz)), clean_tracks=True,
                      clean_tracks_points_behind=int(len(a.tracks) - len(kept)),
-                     ba_mean_reprojection_error_after_px=a.stats.get("ba_mean_reprojection_error_after_px"))
+                     clean_tracks_adjusted_reprojection_error_px=a.stats.get("ba_mean_reprojection_error_after_px"))  # what BA reaches
         out.append(ModelResult(m.image_ids, m.cam_from_world, xyz, _track_colours(kept, ev.features), errors, kept, m.edges, stats,
                                dict(m.confidence)))
     return out
