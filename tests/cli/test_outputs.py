@@ -248,12 +248,13 @@ def test_the_command_line_leaves_the_signal_mask_as_it_found_it(old_output):
     assert not signal.pthread_sigmask(signal.SIG_BLOCK, set()) & {signal.SIGINT, signal.SIGTERM}
 
 
-def test_bundle_adjusted_runs_are_byte_identical_too(tmp_path):
+@pytest.mark.parametrize("bundle_adjust", [{"enabled": True}, {"clean_tracks": True}], ids=["bundle-adjust", "clean-tracks"])
+def test_bundle_adjusted_runs_are_byte_identical_too(tmp_path, bundle_adjust):
     import prago_cli
     from prago_cli.config import RunConfig
 
     cfg = RunConfig(seed=0).replace(cameras={"camera_model": "PINHOLE", "camera_params": (535.4, 539.2, 320.1, 247.6)},
-                                    bundle_adjust={"enabled": True})
+                                    bundle_adjust=bundle_adjust)
     outs = []
     for k in range(2):
         prago_cli.run(EXAMPLE / "images", EXAMPLE / "boxes.json", cfg).write(tmp_path / str(k))
