@@ -225,7 +225,7 @@ def _train_ensemble(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Call
 def fit_linear(samples: list[Sample], l2: float, mean_x: np.ndarray, std_x: np.ndarray) -> tuple[np.ndarray, float]:
     """``(w (F,), b)`` of the L2-penalised logistic regression of the labels on ``(node_x - mean_x) / std_x``
     (Newton steps in float64 from zero, the bias unpenalised; deterministic)."""
-    X = (np.concatenate([s.node_x for s in samples]).astype(np.float64) - mean_x) / std_x
+    X = _standardised(samples, mean_x, std_x)
     y = np.concatenate([s.label for s in samples]).astype(np.float64)
     A = np.c_[X, np.ones(len(X))]
     pen = np.full(A.shape[1], l2)
@@ -242,9 +242,14 @@ def fit_linear(samples: list[Sample], l2: float, mean_x: np.ndarray, std_x: np.n
     return w[:-1], float(w[-1])
 
 
+def _standardised(samples: list[Sample], mean_x: np.ndarray, std_x: np.ndarray) -> np.ndarray:
+    """(N, F) float64: every camera's node inputs, ``(node_x - mean_x) / std_x``."""
+    return (np.concatenate([s.node_x for s in samples]).astype(np.float64) - mean_x) / std_x
+
+
 def linear_logits(samples: list[Sample], w: np.ndarray, b: float, mean_x: np.ndarray, std_x: np.ndarray) -> np.ndarray:
-    X = (np.concatenate([s.node_x for s in samples]).astype(np.float64) - mean_x) / std_x
-    return X @ w + b
+    """Per camera of ``samples`` (in order): the linear member's logit."""
+    return _standardised(samples, mean_x, std_x) @ w + b
 
 
 BLEND_GRID = tuple(k / 10.0 for k in range(11))
