@@ -91,6 +91,25 @@ def test_affine_pass_takes_the_pairs_between_parts_and_keeps_the_rest(example):
     assert again[3] == stats and all(np.array_equal(again[1][p], new_matches[p]) for p in pairs)
 
 
+def test_affine_max_images_bounds_the_images_of_the_pass(example):
+    from prago_cli.pipeline import affine_pass_pairs
+
+    cfg, images, _, _, _, matches, pairs, _ = example
+    cfg = cfg.replace(view_graph={"strong_min_inliers": 10**6})  # every pair lies between parts
+    active = list(range(len(images)))
+    unbounded = affine_pass_pairs(len(images), matches, pairs, active, cfg)
+    assert len({k for p in unbounded for k in p}) == len(images)
+    ranked = sorted(pairs, key=lambda p: (-len(matches[p]), p))
+    for cap in (2, 3, 5):
+        got = affine_pass_pairs(len(images), matches, pairs, active, cfg.replace(features={"affine_max_images": cap}))
+        held = {k for p in got for k in p}
+        assert got and len(held) <= cap and got == sorted(got)
+        assert ranked[0] in got  # the best-supported pair first
+        # greedy in rank order: every pair left out would have added an image beyond the bound
+        assert all(len(held | set(p)) > cap for p in ranked if p not in got)
+    assert affine_pass_pairs(len(images), matches, pairs, active, cfg.replace(features={"affine_max_images": len(images)})) == unbounded
+
+
 def test_affine_pass_does_nothing_when_the_strong_pairs_hold_every_image(example):
     cfg, images, boxes, cameras, features, matches, pairs, _ = example
     cfg = cfg.replace(view_graph={"strong_min_inliers": 1})

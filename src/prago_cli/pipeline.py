@@ -616,7 +616,18 @@ def affine_pass_pairs(n: int, matches: dict, pairs: dict, active: list[int], cfg
     (:func:`~prago_cli.stages.view_graph.pairs_between_parts`); at most ``affine_max_pairs``, most putative
     matches first; in pair order. ``prago graphs`` calls it on each subset's cached evidence."""
     todo = pairs_between_parts(n, pairs, cfg.view_graph, active=active, bridge_min_inliers=cfg.features.affine_bridge_min_inliers)
-    return sorted(sorted(todo, key=lambda p: (-len(matches[p]), p))[: cfg.features.affine_max_pairs])
+    ranked = sorted(todo, key=lambda p: (-len(matches[p]), p))
+    cap = cfg.features.affine_max_images
+    chosen: list[tuple[int, int]] = []
+    held: set[int] = set()
+    for p in ranked:
+        if len(chosen) == cfg.features.affine_max_pairs:
+            break
+        if cap and len(held | set(p)) > cap:
+            continue  # it would add images beyond the bound; a later pair among the images held may still come
+        chosen.append(p)
+        held.update(p)
+    return sorted(chosen)
 
 
 def keep_better_pairs(matches: dict, pairs: dict, todo: list[tuple[int, int]], new_matches: dict, new_pairs: dict,

@@ -66,14 +66,16 @@ class FeaturesConfig:
     affine_roll_step_deg: float = 72.0  # asift: rolls every affine_roll_step_deg / t degrees (ASIFT's 72)
     affine_merge_px: float = 1.0  # asift: detections this close (in the image SIFT ran on) are one keypoint
     affine_max_pairs: int = 40  # auto: at most this many pairs (most putative matches first) get the affine pass
+    # auto: the pass's pairs may hold at most this many images (0: any): its cost is the images' asift extraction
+    affine_max_images: int = 0
     # auto: a strong pair with fewer inliers that alone links two parts does not hold them together (0: any does)
     affine_bridge_min_inliers: int = 60
 
     def __post_init__(self) -> None:
         if self.method not in ("sift", "asift", "auto"):
             raise ValueError(f"unknown feature method {self.method!r} (sift, asift or auto)")
-        if (self.max_num_features is not None and self.max_num_features < 1) or min(self.affine_tilts, self.affine_num_features) < 1 or min(self.affine_max_pairs, self.affine_bridge_min_inliers) < 0:
-            raise ValueError("need max_num_features, affine_num_features, affine_tilts >= 1 and affine_max_pairs, affine_bridge_min_inliers >= 0")
+        if (self.max_num_features is not None and self.max_num_features < 1) or min(self.affine_tilts, self.affine_num_features) < 1 or min(self.affine_max_pairs, self.affine_max_images, self.affine_bridge_min_inliers) < 0:
+            raise ValueError("need max_num_features, affine_num_features, affine_tilts >= 1 and affine_max_pairs, affine_max_images, affine_bridge_min_inliers >= 0")
         if self.max_image_size < 0 or self.contrast_threshold < 0 or self.edge_threshold <= 0 or self.affine_roll_step_deg <= 0:
             raise ValueError("need max_image_size >= 0 (0: never downscale), contrast_threshold >= 0, edge_threshold > 0 and affine_roll_step_deg > 0")
 
