@@ -123,3 +123,35 @@ def test_linear_member_is_trained_blended_and_exported():
 def test_linear_member_needs_folds_to_choose_its_blend():
     with pytest.raises(ValueError, match="calibration_folds"):
         train(_samples(per=2), ConfidenceTrainConfig(hidden=4, rounds=1, epochs=1, linear_l2=1e-3))
+
+
+def test_inputs_outside_the_training_range_are_clamped_to_it():
+    """A 30-image component's size and degrees lie far outside 8-image training graphs: the trained model clamps every
+    input to the training extremes, in torch, TorchScript and numpy alike."""
+    from prago_cli.lab.confidence_train import input_ranges
+
+    samples = _samples()
+    cfg = ConfidenceTrainConfig(hidden=4, rounds=1, epochs=2, batch_graphs=8, members=1, calibration_folds=2, linear_l2=1e-3)
+    net = train(samples, cfg)
+    lo_x, hi_x, lo_e, hi_e = input_ranges(samples)
+    assert np.array_equal(net.lo_x.numpy(), lo_x.astype(np.float32)) and np.array_equal(net.hi_e.numpy(), hi_e.astype(np.float32))
+    arrays = export_arrays(net)
+    assert {"lo_x", "hi_x", "lo_e", "hi_e"} <= set(arrays)
+    s = samples[0]
+    far_x = s.node_x.copy()
+    far_x[:, 11] = 1e3  # far above the range: the same as at its top
+    far_e = s.edge_x.copy()
+    far_e[:, 0] = -1e3
+    at_x, at_e = s.node_x.copy(), s.edge_x.copy()
+    at_x[:, 11], at_e[:, 0] = hi_x[11], lo_e[0]
+    params = ConfidenceParams(arrays)
+    got_far = predict(params, ConfidenceInputs(far_x, s.edge_index, far_e))
+    got_at = predict(params, ConfidenceInputs(at_x.astype(np.float32), s.edge_index, at_e.astype(np.float32)))
+    assert np.allclose(got_far, got_at, atol=1e-7)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(far_x), torch.from_numpy(s.edge_index), torch.from_numpy(far_e)).numpy()
+        scripted = torch.jit.script(net)(torch.from_numpy(far_x), torch.from_numpy(s.edge_index), torch.from_numpy(far_e)).numpy()
+    assert np.allclose(got_far, ref, atol=1e-6) and np.allclose(scripted, ref, atol=1e-7)
+    # without the ranges (older weights) nothing is clamped
+    old = {k: v for k, v in arrays.items() if k not in ("lo_x", "hi_x", "lo_e", "hi_e")}
+    assert not np.allclose(predict(ConfidenceParams(old), ConfidenceInputs(far_x, s.edge_index, far_e)), got_far, atol=1e-4)

@@ -152,8 +152,16 @@ class ConfidenceEnsemble(nn.Module):
         self.register_buffer("lin_mean", torch.zeros(NODE_FEATURES))
         self.register_buffer("lin_std", torch.ones(NODE_FEATURES))
         self.register_buffer("blend", torch.ones(()))
+        # the training inputs' range, per feature: inputs are clamped to it (a 30-image component's size and degrees
+        # lie far outside what 8-image graphs teach, and both members would extrapolate; infinite: no clamp)
+        self.register_buffer("lo_x", torch.full((NODE_FEATURES,), -float("inf")))
+        self.register_buffer("hi_x", torch.full((NODE_FEATURES,), float("inf")))
+        self.register_buffer("lo_e", torch.full((EDGE_FEATURES,), -float("inf")))
+        self.register_buffer("hi_e", torch.full((EDGE_FEATURES,), float("inf")))
 
     def logits(self, node_x: torch.Tensor, edge_index: torch.Tensor, edge_x: torch.Tensor) -> torch.Tensor:
+        node_x = torch.maximum(torch.minimum(node_x, self.hi_x), self.lo_x)
+        edge_x = torch.maximum(torch.minimum(edge_x, self.hi_e), self.lo_e)
         out = torch.zeros(node_x.shape[0], dtype=node_x.dtype)
         for m in self.members:
             out = out + m.logits(node_x, edge_index, edge_x)
@@ -220,6 +228,16 @@ def _train_ensemble(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Call
     stats = _stats(samples)
     members = [_train_member(samples, replace(cfg, seed=cfg.seed + k), stats, log) for k in range(cfg.members)]
     return ConfidenceEnsemble(members).eval()
+
+
+def input_ranges(samples: list[Sample]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per feature, the smallest and largest node and edge inputs of ``samples``: ``(lo_x, hi_x, lo_e, hi_e)`` (edge
+    bounds infinite where the samples hold no edge)."""
+    X = np.concatenate([s.node_x for s in samples]).astype(np.float64)
+    Ex = np.concatenate([s.edge_x for s in samples]).reshape(-1, EDGE_FEATURES).astype(np.float64)
+    if len(Ex) == 0:
+        return X.min(0), X.max(0), np.full(EDGE_FEATURES, -np.inf), np.full(EDGE_FEATURES, np.inf)
+    return X.min(0), X.max(0), Ex.min(0), Ex.max(0)
 
 
 def fit_linear(samples: list[Sample], l2: float, mean_x: np.ndarray, std_x: np.ndarray) -> tuple[np.ndarray, float]:
@@ -321,6 +339,9 @@ def train(samples: list[Sample], cfg: ConfidenceTrainConfig, log: Callable[[str]
             net.blend.fill_(blend)
         if log:
             log(f"linear member: blend {blend:.1f} (the network's share)")
+    with torch.no_grad():  # inputs outside the training range are clamped to it (the fold models above do not clamp)
+        for name, v in zip(("lo_x", "hi_x", "lo_e", "hi_e"), input_ranges(samples)):
+            getattr(net, name).copy_(torch.from_numpy(v.astype(np.float32)))
     if folds and cfg.platt:
         a, b = fit_platt(np.concatenate(z), np.concatenate(y))
         with torch.no_grad():
@@ -358,6 +379,9 @@ def export_arrays(net) -> dict[str, np.ndarray]:
         out["cal_a"], out["cal_b"] = np.float64(float(net.cal_a)), np.float64(float(net.cal_b))
     if isinstance(net, ConfidenceEnsemble) and float(net.blend) != 1.0:
         for key in ("lin_w", "lin_b", "lin_mean", "lin_std", "blend"):
+            out[key] = getattr(net, key).detach().numpy().astype(np.float64)
+    if isinstance(net, ConfidenceEnsemble) and bool(torch.isfinite(net.lo_x).all()):
+        for key in ("lo_x", "hi_x", "lo_e", "hi_e"):
             out[key] = getattr(net, key).detach().numpy().astype(np.float64)
     return out
 

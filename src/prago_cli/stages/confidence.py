@@ -211,7 +211,9 @@ class ConfidenceParams:
     round r: ``w_msg.<r>`` (H + G, H), ``b_msg.<r>`` (H,), ``w_upd.<r>`` (2H, H), ``b_upd.<r>`` (H,); ``w_out`` (H,),
     ``b_out`` (). Optional linear member ``lin_w``, ``lin_mean``, ``lin_std`` (F,), ``lin_b``, ``blend`` (): the logit
     becomes ``blend * mean member logit + (1 - blend) * (((node_x - lin_mean) / lin_std) @ lin_w + lin_b)``.
-    Optional calibration ``cal_a``, ``cal_b`` (): ``p = sigmoid(cal_a * logit + cal_b)``."""
+    Optional calibration ``cal_a``, ``cal_b`` (): ``p = sigmoid(cal_a * logit + cal_b)``. Optional input ranges ``lo_x``,
+    ``hi_x`` (F,), ``lo_e``, ``hi_e`` (G,): the training inputs' per-feature extremes, to which the inputs are clamped
+    first (trained on 8-image graphs, the model would extrapolate a 30-image component's size and degrees)."""
 
     arrays: dict[str, np.ndarray]
 
@@ -235,9 +237,13 @@ def predict(params: ConfidenceParams, inputs: ConfidenceInputs) -> np.ndarray:
     """(n,) probabilities that each camera's rotation error is under 5 deg (numpy float64 forward pass of
     :class:`prago_cli.lab.confidence_train.ConfidenceEnsemble`; golden-tested against its TorchScript export)."""
     a = params.arrays
-    x = (inputs.node_x.astype(np.float64) - a["mean_x"]) / a["std_x"]
+    node_x, edge_x = inputs.node_x.astype(np.float64), inputs.edge_x.astype(np.float64)
+    if "lo_x" in a:  # inputs outside the training range are clamped to it (ConfidenceParams)
+        node_x = np.clip(node_x, a["lo_x"], a["hi_x"])
+        edge_x = np.clip(edge_x, a["lo_e"], a["hi_e"])
+    x = (node_x - a["mean_x"]) / a["std_x"]
     n = len(x)
-    e = (inputs.edge_x.astype(np.float64) - a["mean_e"]) / a["std_e"]
+    e = (edge_x - a["mean_e"]) / a["std_e"]
     src = np.r_[inputs.edge_index[:, 0], inputs.edge_index[:, 1]].astype(np.int64)
     dst = np.r_[inputs.edge_index[:, 1], inputs.edge_index[:, 0]].astype(np.int64)
     ee = np.concatenate([e, e], axis=0)
@@ -253,7 +259,7 @@ def predict(params: ConfidenceParams, inputs: ConfidenceInputs) -> np.ndarray:
         logits.append(h @ a[p + "w_out"] + a[p + "b_out"])
     logit = np.mean(logits, axis=0)
     if "blend" in a:  # the linear member
-        lin = ((inputs.node_x.astype(np.float64) - a["lin_mean"]) / a["lin_std"]) @ a["lin_w"] + a["lin_b"]
+        lin = ((node_x - a["lin_mean"]) / a["lin_std"]) @ a["lin_w"] + a["lin_b"]
         logit = a["blend"] * logit + (1.0 - a["blend"]) * lin
     if "cal_a" in a:
         logit = a["cal_a"] * logit + a["cal_b"]
