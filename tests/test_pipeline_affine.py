@@ -129,3 +129,13 @@ def test_better_prefers_a_candidate_then_more_inliers_and_keeps_strong_edges():
     assert _better(_geom("ok", 29), _geom("ok", 28), 30) and not _better(_geom("ok", 28), _geom("ok", 28), 30)
     assert not _better(_geom("few_boxes", 0), _geom("ransac_failed", 0), 30)
     assert not _better(_geom("ok", 90), _geom("ok", 30), 30)  # a strong first estimate stays
+
+
+def test_better_asks_the_affine_min_gain():
+    # ethiopianHead:30's wrong promotion: 13 inliers (few_inliers) -> 15 (a candidate edge)
+    assert _better(_geom("ok", 15), _geom("few_inliers", 13), 30)  # without the gain rule
+    assert not _better(_geom("ok", 15), _geom("few_inliers", 13), 30, 1.3)  # 15 < ceil(16.9)
+    assert _better(_geom("ok", 17), _geom("few_inliers", 13), 30, 1.3)
+    assert _better(_geom("ok", 15), _geom("few_inliers", 9), 30, 1.3)  # TUM g010's good promotion, 9 -> 15
+    assert _better(_geom("few_inliers", 8), _geom("few_boxes", 0), 30, 1.3)  # nothing before: any gain
+    assert not _better(_geom("ok", 20), _geom("few_inliers", 40), 30, 1.3)  # a candidate with fewer inliers no longer wins

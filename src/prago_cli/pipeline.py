@@ -10,6 +10,7 @@ Progress is reported through ``progress(stage, done, total)``; nothing here prin
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from concurrent.futures import ThreadPoolExecutor
 import time
@@ -598,13 +599,19 @@ def _settle_probed_pairs(cameras, features, matches, boxes, pairs, active, cfg: 
     return {**pairs, **settled}
 
 
-def _better(new: PairGeometry, old: PairGeometry, strong_min_inliers: int) -> bool:
+def _better(new: PairGeometry, old: PairGeometry, strong_min_inliers: int, min_gain: float = 0.0) -> bool:
     """A pair's re-estimate replaces the first one when it is a candidate edge that the first is not, or has
     more inliers at the same status (a ``few_inliers`` pair can still attach cameras). A first estimate
     that is a strong edge (a weak single link, see :func:`_affine_pass`) is kept: SIFT's matches are the
     more precise, and the pass's other pairs between the parts now check it through cycles (replacing
-    them measured worse: TUM median 0.67 against 0.56 degrees over the 20 subsets, seed 1)."""
+    them measured worse: TUM median 0.67 against 0.56 degrees over the 20 subsets, seed 1).
+
+    ``min_gain`` (``features.affine_min_gain``; 0: off): the re-estimate needs at least this many times the first's
+    inliers, rounded up. The affine pass's richer descriptors also find more chance inliers: on ethiopianHead:30 all 7
+    of its replacements were 7-178 degrees off, one of them a 13-inlier pair turned into a 15-inlier candidate edge."""
     if old.status == "ok" and old.num_inliers >= strong_min_inliers:
+        return False
+    if min_gain > 0 and new.num_inliers < math.ceil(min_gain * old.num_inliers):
         return False
     rank = {"ok": 2, "few_inliers": 1}
     return (rank.get(new.status, 0), new.num_inliers) > (rank.get(old.status, 0), old.num_inliers)
@@ -637,7 +644,7 @@ def keep_better_pairs(matches: dict, pairs: dict, todo: list[tuple[int, int]], n
     matches, pairs = dict(matches), dict(pairs)
     improved = 0
     for p in todo:
-        if _better(new_pairs[p], pairs[p], cfg.view_graph.strong_min_inliers):
+        if _better(new_pairs[p], pairs[p], cfg.view_graph.strong_min_inliers, cfg.features.affine_min_gain):
             matches[p], pairs[p] = new_matches[p], dataclasses.replace(new_pairs[p], affine=True)
             improved += 1
     return matches, pairs, improved

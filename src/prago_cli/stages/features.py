@@ -68,6 +68,9 @@ class FeaturesConfig:
     affine_max_pairs: int = 40  # auto: at most this many pairs (most putative matches first) get the affine pass
     # auto: the pass's pairs may hold at most this many images (0: any): its cost is the images' asift extraction
     affine_max_images: int = 0
+    # auto: a pair's re-estimate replaces its SIFT estimate only with at least this many times its inliers (0: off;
+    # see pipeline._better): ethiopianHead:30 1.03 deg instead of 38.5, the 20 TUM subsets unchanged
+    affine_min_gain: float = 1.3
     # auto: a strong pair with fewer inliers that alone links two parts does not hold them together (0: any does)
     affine_bridge_min_inliers: int = 60
 
@@ -76,6 +79,8 @@ class FeaturesConfig:
             raise ValueError(f"unknown feature method {self.method!r} (sift, asift or auto)")
         if (self.max_num_features is not None and self.max_num_features < 1) or min(self.affine_tilts, self.affine_num_features) < 1 or min(self.affine_max_pairs, self.affine_max_images, self.affine_bridge_min_inliers) < 0:
             raise ValueError("need max_num_features, affine_num_features, affine_tilts >= 1 and affine_max_pairs, affine_max_images, affine_bridge_min_inliers >= 0")
+        if self.affine_min_gain < 0:
+            raise ValueError("need affine_min_gain >= 0 (0: off)")
         if self.max_image_size < 0 or self.contrast_threshold < 0 or self.edge_threshold <= 0 or self.affine_roll_step_deg <= 0:
             raise ValueError("need max_image_size >= 0 (0: never downscale), contrast_threshold >= 0, edge_threshold > 0 and affine_roll_step_deg > 0")
 
