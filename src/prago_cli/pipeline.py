@@ -606,9 +606,10 @@ def _better(new: PairGeometry, old: PairGeometry, strong_min_inliers: int, min_g
     more precise, and the pass's other pairs between the parts now check it through cycles (replacing
     them measured worse: TUM median 0.67 against 0.56 degrees over the 20 subsets, seed 1).
 
-    ``min_gain`` (``features.affine_min_gain``; 0: off): the re-estimate needs at least this many times the first's
-    inliers, rounded up. The affine pass's richer descriptors also find more chance inliers: on ethiopianHead:30 all 7
-    of its replacements were 7-178 degrees off, one of them a 13-inlier pair turned into a 15-inlier candidate edge."""
+    ``min_gain`` (``features.affine_min_gain``; 0, the default: off): the re-estimate needs at least this many times
+    the first's inliers, rounded up. The affine pass's richer descriptors also find more chance inliers: on
+    ethiopianHead:30 all 7 of its replacements were 7-178 degrees off. At 1.3 that run went 38.5 -> 1.03 deg, but
+    ethiopianHead:20 3.28 -> 30.0 deg (docs/benchmarks.md), so the rule is not on by default."""
     if old.status == "ok" and old.num_inliers >= strong_min_inliers:
         return False
     if min_gain > 0 and new.num_inliers < math.ceil(min_gain * old.num_inliers):

@@ -69,8 +69,9 @@ class FeaturesConfig:
     # auto: the pass's pairs may hold at most this many images (0: any): its cost is the images' asift extraction
     affine_max_images: int = 0
     # auto: a pair's re-estimate replaces its SIFT estimate only with at least this many times its inliers (0: off;
-    # see pipeline._better): ethiopianHead:30 1.03 deg instead of 38.5, the 20 TUM subsets unchanged
-    affine_min_gain: float = 1.3
+    # see pipeline._better). Off by default: at 1.3 ethiopianHead:30 went 38.5 -> 1.03 deg but ethiopianHead:20
+    # 3.28 -> 30.0 deg (docs/benchmarks.md); the 20 TUM subsets' errors did not change
+    affine_min_gain: float = 0.0
     # auto: a strong pair with fewer inliers that alone links two parts does not hold them together (0: any does)
     affine_bridge_min_inliers: int = 60
 
