@@ -137,6 +137,9 @@ def run_worker(args: list[str], timeout: float = 900.0) -> dict:
     return out
 
 
+_WARNED_NO_WEIGHTS: list[bool] = []  # cli_run says once per bench process that prago found no network weights
+
+
 def cli_run(argv: list[str], out: Path, check: bool = True) -> dict:
     """``prago run ... -o OUT`` exactly as a user starts it (``python -m prago_cli``, a fresh process, nothing
     of the bench inside it): wall time seen from outside, CPU time of the process and of the children it
@@ -163,6 +166,14 @@ def cli_run(argv: list[str], out: Path, check: bool = True) -> dict:
             raise SystemExit(f"bench: prago run failed (exit {proc.returncode}): {lines[-1]}")
         return {"error": lines[-1], "exit_code": proc.returncode, "wall_s": wall}
     report = json.loads((out / "prago_run.json").read_text())
+    nets = report["stats"].get("networks") or {}
+    missing = [w for w in report.get("warnings", []) if w.startswith("no network weights")]
+    if (missing or nets.get("confidence") is False) and "networks.confidence=off" not in " ".join(argv) and not _WARNED_NO_WEIGHTS:
+        # a checkout or copy of src/ without weights/ measures the classical path, without the confidence
+        print("bench: prago run found no network weights (no confidence in prago_run.json"
+              + (f"; it warned: {missing[0]}" if missing else "") + "): these runs are the classical path, not the default",
+              file=sys.stderr)
+        _WARNED_NO_WEIGHTS.append(True)
     return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "timings": report["timings_s"],
             "peak_rss_mb": report["stats"].get("peak_rss_mb", {}), "networks": report["stats"].get("networks"),
             "num_registered": report["num_registered"]}
