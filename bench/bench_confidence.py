@@ -1,9 +1,9 @@
 """The per-camera confidence against the truth: AUROC and calibration of "rotation error under 5 deg".
 
-    python bench/bench_confidence.py [--graphs GRAPHS] [--weights DIR] [--sets tum_fr3_office strecha_fountain]
+    python bench/bench_confidence.py [--graphs GRAPHS...] [--weights DIR] [--sets tum_fr3_office strecha_fountain]
                                      [--limit N] [--workdir DIR] [--json FILE] [--no-loso]
 
-1. **Leave-one-scene-out on real_train** (``--graphs``: the file of ``prago graphs ... --num-graphs 200`` over
+1. **Leave-one-scene-out on real_train** (``--graphs``: the files of ``prago graphs ... --num-graphs 200`` over
    ``../shared/data/real_train``, see ``weights/CONFIDENCE.md``): for each scene group, a model trained with the
    shipped weights' recorded config on the other groups scores the held-out group's cameras (dinoRing stays
    with dino: its views are near-duplicates). The final model (all scenes) is trained too, and its golden
@@ -63,7 +63,8 @@ def dev_set(dataset: Path, workdir: Path, weights: Path, limit: int | None) -> d
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--graphs", type=Path, default=None, help="real_train graphs with runs (prago graphs); default: skip part 1")
+    ap.add_argument("--graphs", type=Path, nargs="+", default=None,
+                    help="real_train graphs files with runs (prago graphs; several are pooled, as train-confidence pools them); default: skip part 1")
     ap.add_argument("--weights", type=Path, default=ROOT / "weights")
     ap.add_argument("--sets", nargs="+", default=["tum_fr3_office", "strecha_fountain"])
     ap.add_argument("--limit", type=int, default=None)
@@ -87,6 +88,8 @@ def main() -> None:
             for sc, m in info["leave_one_scene_out"]["per_scene"].items():
                 rows[f"real_train {sc} (held out)"] = m
             rows["real_train pooled (held out)"] = info["leave_one_scene_out"]["pooled"]
+            for k, m in info["leave_one_scene_out"].get("per_size", {}).items():
+                rows[f"real_train {k}-image graphs (held out)"] = m
     work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="bench_confidence_"))
     pooled_s, pooled_y, costs = [], [], []
     for name in args.sets:

@@ -155,3 +155,16 @@ def test_inputs_outside_the_training_range_are_clamped_to_it():
     # without the ranges (older weights) nothing is clamped
     old = {k: v for k, v in arrays.items() if k not in ("lo_x", "hi_x", "lo_e", "hi_e")}
     assert not np.allclose(predict(ConfidenceParams(old), ConfidenceInputs(far_x, s.edge_index, far_e)), got_far, atol=1e-4)
+
+
+def test_held_out_cameras_are_split_by_graph_size():
+    from prago_cli.lab.confidence_train import _by_size
+
+    samples = _samples(per=2)
+    for k, s in enumerate(samples):
+        s.graph_size = 5 if k % 2 else 8
+    pred = np.arange(sum(len(s.label) for s in samples), dtype=float)
+    parts = _by_size(samples, pred)
+    assert sorted(parts) == [5, 8]
+    assert list(parts[8][0]) == [p for k, s in enumerate(samples) for p in pred[5 * k : 5 * k + 5] if k % 2 == 0]
+    assert all(len(p) == len(y) == 20 for p, y in parts.values())

@@ -37,7 +37,7 @@ def test_the_file_holds_the_pairs_the_runtime_judges(graphs):
     from prago_cli.lab.real_graphs import EvidenceCache, GraphsConfig, load_scene
 
     scene = load_scene(EXAMPLE)
-    cache = EvidenceCache(scene, GraphsConfig(size=6).run_config(), graphs / "cache")
+    cache = EvidenceCache(scene, GraphsConfig(sizes=(6,)).run_config(), graphs / "cache")
     assert isinstance(cache.cfg, RunConfig) and cache.pairs
     for _, _, g in iter_posernet_json(graphs / "g.json"):
         names = [c.image_path.split("/", 1)[1] for c in g.cameras]

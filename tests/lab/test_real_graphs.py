@@ -78,7 +78,7 @@ def test_the_run_matches_prago_run_on_the_whole_example(tmp_path, overrides):
     from prago_cli.api import run as api_run
     from prago_cli.lab.real_graphs import EvidenceCache, GraphsConfig, run_subset
 
-    cfg = GraphsConfig(size=8, overrides=GraphsConfig().overrides + overrides)
+    cfg = GraphsConfig(sizes=(8,), overrides=GraphsConfig().overrides + overrides)
     # the scene-wide cache holds full two-view runs: prago run's below two_view.probe_min_images (16) images
     assert cfg.run_config().two_view.probe_confidence == 0.0 and cfg.run_config().two_view.probe_min_images > 8
     assert cfg.run_config().features.method == "auto"
@@ -134,3 +134,53 @@ def test_test_scenes_split_and_train_refuses_an_empty_split(built):
     assert res.exit_code == 3 and "no usable graph in its 'train' split" in res.stderr
     bad = CliRunner().invoke(main, ["graphs", str(EXAMPLE), "-o", str(tmp / "x.json"), "--scene-graphs", "nosuch=3", "-q"])
     assert bad.exit_code == 2 and "not among the scenes" in bad.stderr and not (tmp / "x.json").exists()
+
+
+def test_several_sizes_in_one_file(built):
+    tmp, _ = built
+    report = _graphs(tmp, tmp / "m.json", "--workers", "1", "--size", "5")  # with _graphs' --size 6: sizes 6 and 5
+    assert report["graphs"] == {"train": 6}
+    graphs = read_posernet_json(tmp / "m.json")["train"]
+    sizes = [g.num_cameras for g in graphs]
+    assert sizes == [6, 6, 6, 5, 5, 5]
+    assert [g.meta["subset"] for g in graphs][:4] == ["n06s00000", "n06s00001", "n06s00002", "n05s00000"]
+    # a size's subsets are the ones a single-size call draws
+    single = read_posernet_json(tmp / "a.json")["train"]
+    assert [g.meta["images"] for g in graphs[:3]] == [g.meta["images"] for g in single]
+
+
+def test_options_added_off_keep_the_cache_key():
+    from prago_cli.lab.real_graphs import GraphsConfig, _config_key
+
+    base = GraphsConfig().run_config()
+    assert base.features.affine_max_images == 0 and base.features.affine_min_gain == 0.0
+    key = _config_key(base)
+    # what the key was before those options existed: the same configuration without them
+    import hashlib
+
+    d = base.to_dict()
+    used = {"seed": d["seed"]} | {k: dict(d[k]) for k in ("features", "matching", "box_association", "two_view")}
+    used["features"] = {k: v for k, v in used["features"].items() if k not in ("affine_max_images", "affine_min_gain")}
+    used["features"]["method"] = "sift"
+    assert key == hashlib.sha256(json.dumps(used, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    on = GraphsConfig(overrides=GraphsConfig().overrides + ("features.affine_min_gain=1.3",)).run_config()
+    assert _config_key(on) != key
+
+
+def test_train_confidence_pools_several_graphs_files(built, tmp_path):
+    pytest.importorskip("torch")
+    tmp, _ = built
+    if not (tmp / "m.json").exists():
+        _graphs(tmp, tmp / "m.json", "--workers", "1", "--size", "5")
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"hidden": 4, "rounds": 1, "epochs": 1, "members": 1, "calibration_folds": 0, "platt": False}))
+    res = CliRunner().invoke(main, ["train-confidence", str(tmp / "a.json"), str(tmp / "m.json"), "-o", str(tmp_path / "w"),
+                                    "--config", str(cfg), "--no-loso", "-q"])
+    assert res.exit_code == 0, res.output
+    info = json.loads(res.stdout)
+    from prago_cli.lab.confidence_train import load_samples
+
+    one, two = load_samples(tmp / "a.json"), load_samples(tmp / "m.json")
+    assert info["data"]["num_models"] == len(one) + len(two) and info["data"]["graphs_file"] == "a.json`, `m.json"
+    assert {s.graph_size for s in one} == {6} and {s.graph_size for s in two} == {5, 6}
+    assert "Trained on `a.json`, `m.json`" in (tmp_path / "w" / "CONFIDENCE.md").read_text()

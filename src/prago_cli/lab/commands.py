@@ -76,8 +76,9 @@ def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, oracl
 @click.option("--boxes", "boxes_dir", type=click.Path(path_type=Path, exists=True, file_okay=False), default=None,
               help="Folder of boxes files named <scene>.json (default: each scene's own boxes.json).")
 @click.option("--subsets", is_flag=True, help="Each scene's subsets.json instead of sampled subsets.")
-@click.option("--size", type=click.IntRange(5, 30), default=8, show_default=True, help="Images per graph.")
-@click.option("--num-graphs", type=click.IntRange(1), default=400, show_default=True, help="Sampled graphs per scene.")
+@click.option("--size", "sizes", type=click.IntRange(5, 30), multiple=True, default=(8,), show_default=True,
+              help="Images per graph (repeatable: --num-graphs graphs of each size).")
+@click.option("--num-graphs", type=click.IntRange(1), default=400, show_default=True, help="Sampled graphs per scene and size.")
 @click.option("--scene-graphs", "scene_counts", multiple=True, metavar="SCENE=N", help="Sampled graphs for one scene (repeatable; default --num-graphs).")
 @click.option("--max-view-angle", type=click.FloatRange(0, 180, min_open=True), default=60.0, show_default=True,
               help="Covisible: ground-truth viewing directions within this angle (degrees).")
@@ -89,7 +90,7 @@ def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, oracl
 @click.option("--no-run", is_flag=True, help="Graphs only: not the run's poses, errors and confidence inputs (much faster).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("-q", "--quiet", is_flag=True)
-def graphs_cmd(scenes, output, boxes_dir, subsets, size, num_graphs, scene_counts, max_view_angle, test_scenes, cache_dir, seed, workers, no_run, overwrite, quiet) -> None:
+def graphs_cmd(scenes, output, boxes_dir, subsets, sizes, num_graphs, scene_counts, max_view_angle, test_scenes, cache_dir, seed, workers, no_run, overwrite, quiet) -> None:
     """Real view graphs from SCENES (folders with images/, gt/ and boxes), built by prago run's own stages."""
     try:
         from prago_cli.lab.real_graphs import GraphsConfig, SceneSpec, build_graphs
@@ -108,7 +109,7 @@ def graphs_cmd(scenes, output, boxes_dir, subsets, size, num_graphs, scene_count
         unknown = (test | set(counts)) - {Path(s).name for s in scenes}
         if unknown:
             raise click.BadParameter(f"not among the scenes: {', '.join(sorted(unknown))}", param_hint="--test-scenes / --scene-graphs")
-        cfg = GraphsConfig(size=size, num_graphs=num_graphs, max_view_angle_deg=max_view_angle, seed=seed, run=not no_run)
+        cfg = GraphsConfig(sizes=tuple(dict.fromkeys(sizes)), num_graphs=num_graphs, max_view_angle_deg=max_view_angle, seed=seed, run=not no_run)
         log = (lambda *a: None) if quiet else (lambda stage, done, total: _console().print(f"{stage}: {done}/{total}", markup=False)
                                                 if done == total or done % 100 == 0 else None)
         report = build_graphs(specs, output, cfg, cache_dir, overwrite=overwrite, progress=log, workers=workers)
@@ -120,12 +121,12 @@ def graphs_cmd(scenes, output, boxes_dir, subsets, size, num_graphs, scene_count
     click.echo(json.dumps({"output": str(output), "graphs": report.counts, "scenes": report.per_scene}, indent=1))
 
 
-def _training_command(name: str, files: str, config_help: str):
+def _training_command(name: str, files: str, config_help: str, many: bool = False):
     """The options ``train-confidence`` and ``train-edges`` share: the graphs file, ``-o``, ``--dev``, ``--config``,
     ``--no-loso``, ``-q``."""
     def wrap(fn):
         for option in reversed([
-            click.argument("graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False)),
+            click.argument("graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), **({"nargs": -1, "required": True} if many else {})),
             click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help=f"Folder for {files}."),
             click.option("--dev", "dev_graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
                          help="Graphs of scenes never trained on (prago graphs --subsets on the dev sets): metrics only."),
@@ -143,16 +144,17 @@ def _train_log(quiet: bool):
 
 
 @_training_command("train-confidence", "confidence_v1.{pt,npz,json}",
-                   "JSON ConfidenceTrainConfig fields, plus \"commands\" for the card (the shipped one: weights/confidence_config.json).")
+                   "JSON ConfidenceTrainConfig fields, plus \"commands\" for the card (the shipped one: weights/confidence_config.json).", many=True)
 def train_confidence_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet) -> None:
-    """Train the per-camera confidence on real graphs (prago graphs), leave-one-scene-out metrics, export."""
+    """Train the per-camera confidence on real graphs (prago graphs; several files are pooled), leave-one-scene-out
+    metrics, export."""
     try:
         from prago_cli.lab.confidence_train import ConfidenceTrainConfig, train_and_evaluate
 
         raw = json.loads(Path(config_path).read_text()) if config_path else {}
         commands = raw.pop("commands", [])  # how the graphs and these weights were made (for the card)
         cfg = ConfidenceTrainConfig(**raw)
-        info = train_and_evaluate(graphs, output, cfg, dev_graphs, loso=not no_loso, log=_train_log(quiet), commands=commands)
+        info = train_and_evaluate(list(graphs), output, cfg, dev_graphs, loso=not no_loso, log=_train_log(quiet), commands=commands)
     except Exception as err:  # noqa: BLE001
         fail(err)
         return

@@ -63,6 +63,7 @@ class Sample:
     edge_x: np.ndarray  # (E, G) float32
     label: np.ndarray  # (n,) float32, 1 = rotation error under 5 deg
     rot_err_deg: np.ndarray  # (n,)
+    graph_size: int = 0  # images of the graph the model is from
 
 
 def load_samples(path: Path, splits=None) -> list[Sample]:
@@ -87,8 +88,20 @@ def load_samples(path: Path, splits=None) -> list[Sample]:
                 node_x, edge_index, edge_x = m["node_x"], m["edge_index"], m["edge_x"]
             out.append(Sample(g.meta.get("scene", "?"), f"{split}[{k}]", np.asarray(node_x, np.float32).reshape(len(imgs), NODE_FEATURES),
                               np.asarray(edge_index, np.int64).reshape(-1, 2), np.asarray(edge_x, np.float32).reshape(-1, EDGE_FEATURES),
-                              (e < ROT_OK_DEG).astype(np.float32), e))
+                              (e < ROT_OK_DEG).astype(np.float32), e, g.num_cameras))
     return out
+
+
+def load_all(paths) -> list[Sample]:
+    """:func:`load_samples` of one graphs file or several, pooled in the order given."""
+    return [s for p in ([paths] if isinstance(paths, (str, Path)) else paths) for s in load_samples(p)]
+
+
+def _by_size(samples: list[Sample], pred: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per graph size: (predictions, labels) of ``samples``' cameras (``pred`` in their order)."""
+    size = np.concatenate([np.full(len(s.label), s.graph_size) for s in samples])
+    y = np.concatenate([s.label for s in samples])
+    return {int(k): (pred[size == k], y[size == k]) for k in np.unique(size)}
 
 
 def _torch():
@@ -432,17 +445,18 @@ def export(net, out_dir: Path, cfg: ConfidenceTrainConfig, extra: dict | None = 
     return info
 
 
-def train_and_evaluate(graphs: Path, out_dir: Path, cfg: ConfidenceTrainConfig, dev_graphs: Path | None = None,
+def train_and_evaluate(graphs, out_dir: Path, cfg: ConfidenceTrainConfig, dev_graphs: Path | None = None,
                        loso: bool = True, log: Callable[[str], None] | None = None, commands: list[str] | None = None) -> dict:
-    """Leave-one-scene-out metrics on ``graphs`` (per scene group and pooled), the final model trained on all of
-    them, exported to ``out_dir``, and its metrics on ``dev_graphs`` (scenes never trained on). Returns the card's
-    numbers (also written to ``confidence_v1.json``)."""
-    samples = load_samples(graphs)
+    """Leave-one-scene-out metrics on ``graphs`` (one file or several, pooled; per scene group, per graph size and
+    pooled), the final model trained on all of them, exported to ``out_dir``, and its metrics on ``dev_graphs``
+    (scenes never trained on). Returns the card's numbers (also written to ``confidence_v1.json``)."""
+    files = [Path(graphs)] if isinstance(graphs, (str, Path)) else [Path(g) for g in graphs]
+    samples = load_all(files)
     if not samples:
         from prago_cli.errors import InputError
 
-        raise InputError("no graph with a run (prago graphs writes prago_meta.run)", path=graphs)
-    result: dict = {"commands": list(commands or []), "data": {"graphs_file": Path(graphs).name, "num_models": len(samples),
+        raise InputError("no graph with a run (prago graphs writes prago_meta.run)", path=files[0])
+    result: dict = {"commands": list(commands or []), "data": {"graphs_file": "`, `".join(f.name for f in files), "num_models": len(samples),
                              "num_cameras": int(sum(len(s.label) for s in samples)),
                              "scenes": sorted({s.scene for s in samples})}}
     if loso:
@@ -459,6 +473,16 @@ def train_and_evaluate(graphs: Path, out_dir: Path, cfg: ConfidenceTrainConfig, 
         pooled_p = np.concatenate([p for _, p in folds.values()])
         pooled_y = np.concatenate([np.concatenate([s.label for s in t]) for t, _ in folds.values()])
         result["leave_one_scene_out"] = {"per_scene": per, "pooled": metrics(pooled_p, pooled_y)}
+        sizes = _by_size([s for t, _ in folds.values() for s in t], pooled_p)
+        if len(sizes) > 1:  # graphs of several sizes: the held-out cameras by graph size, and each scene on 8 images
+            result["leave_one_scene_out"]["per_size"] = {str(k): metrics(p, y) for k, (p, y) in sizes.items()}
+            at8 = {}
+            for grp, (test_s, pred) in folds.items():
+                for sc in sorted({s.scene for s in test_s}):
+                    m = np.concatenate([np.full(len(s.label), s.scene == sc and s.graph_size == 8) for s in test_s])
+                    if m.any():
+                        at8[sc] = metrics(pred[m], np.concatenate([s.label for s in test_s])[m])
+            result["leave_one_scene_out"]["per_scene_8_images"] = at8
     net = train(samples, cfg, log)
     if dev_graphs is not None:
         dev = load_samples(dev_graphs)
@@ -525,6 +549,11 @@ def card(info: dict) -> str:
         lines += ["Reliability diagram, pooled held-out cameras:", "", "| confidence bin | cameras | mean confidence | fraction under 5 deg |", "|---|---:|---:|---:|"]
         lines += [f"| {b['bin'][0]:.1f}-{b['bin'][1]:.1f} | {b['count']} | {b['mean_confidence']:.3f} | {b['fraction_under_5_deg']:.3f} |" for b in lo["pooled"]["reliability"]]
         lines.append("")
+        if "per_size" in lo:
+            lines += ["Held-out cameras by the size of their graph:", "",
+                      *metrics_table({f"{k}-image graphs": v for k, v in lo["per_size"].items()}), "",
+                      "Each scene's held-out cameras of 8-image graphs only:", "",
+                      *metrics_table({f"{k}, 8 images": v for k, v in lo["per_scene_8_images"].items()}), ""]
     if "dev_graphs" in info:
         dv = info["dev_graphs"]
         lines += ["## Dev sets (never trained on; graphs of their subsets.json, prago run's own runs)", "",

@@ -4,7 +4,7 @@ A *scene* is a folder with ``images/``, ``gt/`` (a COLMAP model: intrinsics and 
 image) and a boxes file (``boxes.json`` in the folder, or one given per scene, e.g. from ``prago detect``).
 For each scene:
 
-1. **Subsets.** ``num_graphs`` sets of ``size`` images (5-30), drawn under ``seed``: a first image uniformly,
+1. **Subsets.** ``num_graphs`` sets of ``size`` images (5-30; for each of several sizes), drawn under ``seed``: a first image uniformly,
    then, one at a time, an image *covisible* with one already drawn (the ground-truth viewing directions
    within ``max_view_angle_deg``: the rule for object-centric captures, where every camera looks at the
    object); a set seen before is drawn again. Or the named subsets of a ``subsets.json``.
@@ -65,16 +65,16 @@ ROT_OK_DEG = 5.0  # the confidence's event: rotation error under this
 
 @dataclass(frozen=True)
 class GraphsConfig:
-    size: int = 8  # images per graph (5-30)
-    num_graphs: int = 400  # per scene (sampled scenes; subsets files give their own)
+    sizes: tuple[int, ...] = (8,)  # images per graph (each 5-30); several: num_graphs graphs of each size
+    num_graphs: int = 400  # per scene and size (sampled scenes; subsets files give their own)
     max_view_angle_deg: float = 60.0  # covisible: ground-truth viewing directions within this angle
     seed: int = 0
     overrides: tuple[str, ...] = GRAPH_OVERRIDES  # RunConfig --set items
     run: bool = True  # the run's poses, errors and confidence inputs per graph (prago_meta.run; about 1-2 s of CPU per graph)
 
     def __post_init__(self) -> None:
-        if not 5 <= self.size <= 30:
-            raise ValueError("graph size must be 5-30 images")
+        if not self.sizes or any(not 5 <= k <= 30 for k in self.sizes) or len(set(self.sizes)) != len(self.sizes):
+            raise ValueError("graph sizes must be distinct, each 5-30 images")
         if self.num_graphs < 1 or not 0.0 < self.max_view_angle_deg <= 180.0 or self.seed < 0:
             raise ValueError("need num_graphs >= 1, 0 < max_view_angle_deg <= 180, seed >= 0")
 
@@ -189,9 +189,17 @@ def subsets_from_file(path: Path, scene: Scene) -> list[tuple[str, tuple[int, ..
 # ----------------------------------------------------------------------------------------------- cache
 
 
+# options added after caches existed, whose off value computes what a configuration without them computed: left out
+# of the key at that value, so that those caches stay valid
+KEY_NEUTRAL = {("features", "affine_max_images"): 0, ("features", "affine_min_gain"): 0.0}
+
+
 def _config_key(cfg: RunConfig) -> str:
     d = cfg.to_dict()
-    used = {k: d[k] for k in ("seed", "features", "matching", "box_association", "two_view")}
+    used = {"seed": d["seed"]} | {k: dict(d[k]) for k in ("features", "matching", "box_association", "two_view")}
+    for (section, name), off in KEY_NEUTRAL.items():
+        if used[section].get(name, off) == off:
+            used[section].pop(name, None)
     # auto's first pass is SIFT: the SIFT pass's evidence is one cache for both (its affine pass is kept beside it)
     used["features"] = {**used["features"], "method": "sift" if used["features"]["method"] == "auto" else used["features"]["method"]}
     return hashlib.sha256(json.dumps(used, sort_keys=True, default=str).encode()).hexdigest()[:12]
@@ -533,8 +541,11 @@ def scene_graphs(spec: SceneSpec, cfg: GraphsConfig, cache_dir: Path | None, pro
         named = subsets_from_file(spec.subsets, scene)
     else:
         count = spec.num_graphs if spec.num_graphs is not None else cfg.num_graphs
-        sampled = sample_subsets(covisibility(scene.cam_from_world, cfg.max_view_angle_deg), cfg.size, count, cfg.seed)
-        named = [(f"s{k:05d}", s) for k, s in enumerate(sampled)]
+        cov = covisibility(scene.cam_from_world, cfg.max_view_angle_deg)
+        named = []
+        for size in cfg.sizes:  # each size drawn under the same seed; one size keeps the names s00000, ...
+            tag = f"n{size:02d}" if len(cfg.sizes) > 1 else ""
+            named += [(f"{tag}s{k:05d}", s) for k, s in enumerate(sample_subsets(cov, size, count, cfg.seed))]
     cache = EvidenceCache(scene, rcfg, cache_dir)
     cache.ensure([(a, b) for _, s in named for ai, a in enumerate(s) for b in s[ai + 1 :]], progress, subsets=[s for _, s in named])
     stats = {"graphs": 0, "cameras": 0, "registered": 0, "under_5_deg": 0}
