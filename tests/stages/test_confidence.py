@@ -156,16 +156,16 @@ def test_prago_run_writes_confidences_without_importing_torch(tmp_path):
 
 @pytest.mark.skipif(not (WEIGHTS / "confidence_v1.npz").is_file(), reason="no shipped confidence weights")
 def test_shipped_weights_clamp_a_large_component_to_the_training_range():
-    """Trained on 8-image graphs: a 30-camera component's size input is clamped to the largest trained (8 cameras)."""
+    """Trained on graphs of 5-30 images: a 60-camera component's size input is clamped to the largest trained (30 cameras)."""
     params = load_params(WEIGHTS / "confidence_v1.npz")
     a = params.arrays
-    assert {"lo_x", "hi_x", "lo_e", "hi_e"} <= set(a) and abs(a["hi_x"][11] - 8 / 30) < 1e-6
+    assert {"lo_x", "hi_x", "lo_e", "hi_e"} <= set(a) and abs(a["hi_x"][11] - 30 / 30) < 1e-6
     rng = np.random.default_rng(3)
     x = np.clip(a["mean_x"] + 0.3 * a["std_x"] * rng.normal(size=(4, NODE_FEATURES)), a["lo_x"], a["hi_x"])
     ei = np.array([[0, 1], [0, 2], [1, 2], [2, 3]], dtype=np.int64)
     ex = np.clip(a["mean_e"] + 0.3 * a["std_e"] * rng.normal(size=(4, EDGE_FEATURES)), a["lo_e"], a["hi_e"]).astype(np.float32)
-    big, eight = x.copy(), x.copy()
-    big[:, 11], eight[:, 11] = 30 / 30, 8 / 30
+    big, most = x.copy(), x.copy()  # most: the largest trained component
+    big[:, 11], most[:, 11] = 60 / 30, 30 / 30
     p_big = predict(params, ConfidenceInputs(big.astype(np.float32), ei, ex))
-    p_eight = predict(params, ConfidenceInputs(eight.astype(np.float32), ei, ex))
-    assert np.allclose(p_big, p_eight, atol=1e-7) and p_big.min() > 1e-3
+    p_most = predict(params, ConfidenceInputs(most.astype(np.float32), ei, ex))
+    assert np.allclose(p_big, p_most, atol=1e-7) and p_big.min() > 1e-3
