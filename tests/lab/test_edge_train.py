@@ -68,6 +68,12 @@ def test_train_edges_is_deterministic_and_the_stage_gives_the_module_answers(gra
     with torch.no_grad():
         ref = module(torch.from_numpy(x)).numpy()
     assert np.allclose(predict(params, x), ref, atol=1e-6)
+    # two files are pooled: the same file twice gives twice the pairs
+    res = CliRunner().invoke(main, ["train-edges", str(graphs / "g.json"), str(graphs / "g.json"), "--config", str(cfg), "--no-loso",
+                                    "-o", str(tmp_path / "c"), "-q"])
+    assert res.exit_code == 0, res.output
+    two = json.loads(res.stdout)["data"]
+    assert two["num_pairs"] == 2 * outs[0]["data"]["num_pairs"] and two["graphs_file"] == "g.json`, `g.json"
 
 
 def test_train_edges_refuses_a_bad_config(graphs, tmp_path):

@@ -121,12 +121,12 @@ def graphs_cmd(scenes, output, boxes_dir, subsets, sizes, num_graphs, scene_coun
     click.echo(json.dumps({"output": str(output), "graphs": report.counts, "scenes": report.per_scene}, indent=1))
 
 
-def _training_command(name: str, files: str, config_help: str, many: bool = False):
-    """The options ``train-confidence`` and ``train-edges`` share: the graphs file, ``-o``, ``--dev``, ``--config``,
-    ``--no-loso``, ``-q``."""
+def _training_command(name: str, files: str, config_help: str):
+    """The options ``train-confidence`` and ``train-edges`` share: the graphs files (several are pooled), ``-o``,
+    ``--dev``, ``--config``, ``--no-loso``, ``-q``."""
     def wrap(fn):
         for option in reversed([
-            click.argument("graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), **({"nargs": -1, "required": True} if many else {})),
+            click.argument("graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), nargs=-1, required=True),  # pooled
             click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help=f"Folder for {files}."),
             click.option("--dev", "dev_graphs", type=click.Path(path_type=Path, exists=True, dir_okay=False), default=None,
                          help="Graphs of scenes never trained on (prago graphs --subsets on the dev sets): metrics only."),
@@ -144,7 +144,7 @@ def _train_log(quiet: bool):
 
 
 @_training_command("train-confidence", "confidence_v1.{pt,npz,json}",
-                   "JSON ConfidenceTrainConfig fields, plus \"commands\" for the card (the shipped one: weights/confidence_config.json).", many=True)
+                   "JSON ConfidenceTrainConfig fields, plus \"commands\" for the card (the shipped one: weights/confidence_config.json).")
 def train_confidence_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet) -> None:
     """Train the per-camera confidence on real graphs (prago graphs; several files are pooled), leave-one-scene-out
     metrics, export."""
@@ -164,12 +164,13 @@ def train_confidence_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet
 @_training_command("train-edges", "edge_reliability_v1.{pt,npz,json} and EDGES.md",
                    "JSON EdgeTrainConfig fields, \"threshold\" and \"commands\" for the card (the shipped one: weights/edges_config.json).")
 def train_edges_cmd(graphs, output, dev_graphs, config_path, no_loso, quiet) -> None:
-    """Train the edge-reliability network on real graphs (prago graphs), leave-one-scene-out metrics, export."""
+    """Train the edge-reliability network on real graphs (prago graphs; several files are pooled), leave-one-scene-out
+    metrics, export."""
     try:
         from prago_cli.lab.edge_train import config_from_json, train_and_evaluate
 
         cfg, commands, threshold = config_from_json(json.loads(Path(config_path).read_text()) if config_path else {})
-        info = train_and_evaluate(graphs, output, cfg, dev_graphs, threshold=threshold, loso=not no_loso, log=_train_log(quiet), commands=commands)
+        info = train_and_evaluate(list(graphs), output, cfg, dev_graphs, threshold=threshold, loso=not no_loso, log=_train_log(quiet), commands=commands)
     except Exception as err:  # noqa: BLE001
         fail(err)
         return
