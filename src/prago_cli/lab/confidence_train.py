@@ -92,9 +92,14 @@ def load_samples(path: Path, splits=None) -> list[Sample]:
     return out
 
 
-def load_all(paths) -> list[Sample]:
-    """:func:`load_samples` of one graphs file or several, pooled in the order given."""
-    return [s for p in ([paths] if isinstance(paths, (str, Path)) else paths) for s in load_samples(p)]
+def graphs_files(graphs) -> list[Path]:
+    """One graphs file or several (the training commands pool them, in the order given), as a list."""
+    return [Path(graphs)] if isinstance(graphs, (str, Path)) else [Path(g) for g in graphs]
+
+
+def files_label(files: list[Path]) -> str:
+    """The files' names as the cards quote them: joined by a closing backtick, a comma and an opening one."""
+    return "`, `".join(f.name for f in files)
 
 
 def _by_size(samples: list[Sample], pred: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -450,13 +455,13 @@ def train_and_evaluate(graphs, out_dir: Path, cfg: ConfidenceTrainConfig, dev_gr
     """Leave-one-scene-out metrics on ``graphs`` (one file or several, pooled; per scene group, per graph size and
     pooled), the final model trained on all of them, exported to ``out_dir``, and its metrics on ``dev_graphs``
     (scenes never trained on). Returns the card's numbers (also written to ``confidence_v1.json``)."""
-    files = [Path(graphs)] if isinstance(graphs, (str, Path)) else [Path(g) for g in graphs]
-    samples = load_all(files)
+    files = graphs_files(graphs)
+    samples = [s for f in files for s in load_samples(f)]
     if not samples:
         from prago_cli.errors import InputError
 
         raise InputError("no graph with a run (prago graphs writes prago_meta.run)", path=files[0])
-    result: dict = {"commands": list(commands or []), "data": {"graphs_file": "`, `".join(f.name for f in files), "num_models": len(samples),
+    result: dict = {"commands": list(commands or []), "data": {"graphs_file": files_label(files), "num_models": len(samples),
                              "num_cameras": int(sum(len(s.label) for s in samples)),
                              "scenes": sorted({s.scene for s in samples})}}
     if loso:
@@ -477,11 +482,12 @@ def train_and_evaluate(graphs, out_dir: Path, cfg: ConfidenceTrainConfig, dev_gr
         if len(sizes) > 1:  # graphs of several sizes: the held-out cameras by graph size, and each scene on 8 images
             result["leave_one_scene_out"]["per_size"] = {str(k): metrics(p, y) for k, (p, y) in sizes.items()}
             at8 = {}
-            for grp, (test_s, pred) in folds.items():
+            for test_s, pred in folds.values():
+                y = np.concatenate([s.label for s in test_s])
                 for sc in sorted({s.scene for s in test_s}):
                     m = np.concatenate([np.full(len(s.label), s.scene == sc and s.graph_size == 8) for s in test_s])
                     if m.any():
-                        at8[sc] = metrics(pred[m], np.concatenate([s.label for s in test_s])[m])
+                        at8[sc] = metrics(pred[m], y[m])
             result["leave_one_scene_out"]["per_scene_8_images"] = at8
     net = train(samples, cfg, log)
     if dev_graphs is not None:

@@ -235,14 +235,16 @@ def train_and_evaluate(graphs, out_dir: Path, cfg: EdgeTrainConfig, dev_graphs: 
                        loso: bool = True, log: Callable[[str], None] | None = None, commands: list[str] | None = None) -> dict:
     """Leave-one-scene-out metrics on ``graphs`` (one file or several, pooled in the order given), the final ensemble
     trained on all of them, its metrics on ``dev_graphs``, exported to ``out_dir`` with its card (``EDGES.md``)."""
-    files = [Path(graphs)] if isinstance(graphs, (str, Path)) else [Path(g) for g in graphs]
+    from prago_cli.lab.confidence_train import files_label, graphs_files
+
+    files = graphs_files(graphs)
     samples = [s for f in files for s in load_pair_samples(f)]
     if not samples:
         from prago_cli.errors import InputError
 
         raise InputError("no graph with a judged pair (a 5-point pose, status ok or few_inliers)", path=files[0])
     result: dict = {"commands": list(commands or []), "threshold": threshold,
-                    "data": {"graphs_file": "`, `".join(f.name for f in files), "num_graphs": len(samples), "num_pairs": int(sum(len(s.x) for s in samples)),
+                    "data": {"graphs_file": files_label(files), "num_graphs": len(samples), "num_pairs": int(sum(len(s.x) for s in samples)),
                              "scenes": sorted({s.scene for s in samples})}}
     if loso:
         per, pooled_p, pooled_y = {}, [], []
