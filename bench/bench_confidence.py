@@ -104,7 +104,7 @@ def main() -> None:
     print("\n".join(metrics_table(rows)))
     if costs:
         out["confidence_stage_s"] = {"median": statistics.median(costs), "max": max(costs), "runs": len(costs)}
-        print(f"\nconfidence stage (load + forward, numpy): median {1000 * statistics.median(costs):.1f} ms, max {1000 * max(costs):.1f} ms over {len(costs)} runs")
+        print(f"\nconfidence stage (inputs with their averaging starts, load, forward; numpy): median {1000 * statistics.median(costs):.1f} ms, max {1000 * max(costs):.1f} ms over {len(costs)} runs")
     if "reproduced" in out:
         print(f"final model's golden outputs equal the shipped weights': {out['reproduced']}")
     if args.json:

@@ -164,9 +164,17 @@ class ComponentPoses:
     edges: list[tuple[int, int]]  # the pairs the rotation averaging used (global)
     parts: list[list[int]]  # parts that solid edges hold together, largest first (global)
     weakly_constrained: list[int]  # local indices
-    confidence_inputs: ConfidenceInputs
     rotation_decision: dict | None
     confidence_raw: dict = dataclasses.field(default_factory=dict)  # confidence_inputs' arguments (prago graphs records them)
+    _inputs: ConfidenceInputs | None = dataclasses.field(default=None, repr=False)
+
+    @property
+    def confidence_inputs(self) -> ConfidenceInputs:
+        """The confidence's inputs, computed on first use: a run without the confidence does not pay for them
+        (their averaging starts cost tens of milliseconds on 8 images, about a second on 300)."""
+        if self._inputs is None:
+            self._inputs = confidence_inputs(**self.confidence_raw)
+        return self._inputs
 
 
 def pose_component(component: list[int], graph: ViewGraph, ev: Evidence, cfg: RunConfig, timer: _Timer, nets: dict | None = None) -> ComponentPoses:
@@ -198,7 +206,7 @@ def pose_component(component: list[int], graph: ViewGraph, ev: Evidence, cfg: Ru
            "support": support, "tier": tier, "R_abs": np.array(R_abs, dtype=np.float64), "centres": None if pos.centres is None else np.array(pos.centres, dtype=np.float64),
            "direction_edges": np.asarray(pos.edges, dtype=np.int64).reshape(-1, 2), "directions": np.array(pos.directions, dtype=np.float64).reshape(-1, 3),
            "outside_main_part": outside, "weakly_constrained": weak_mask}
-    return ComponentPoses(cam_from_world, pos, list(ra_edges), parts, list(weak), confidence_inputs(**raw), decision, raw)
+    return ComponentPoses(cam_from_world, pos, list(ra_edges), parts, list(weak), decision, raw)
 
 
 def reconstruct_component(

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prago_cli.stages.confidence import EDGE_FEATURES, NODE_FEATURES, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params, predict
+from prago_cli.stages.confidence import EDGE_FEATURES, NODE_FEATURES, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params, predict, start_agreement
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "weights"
 
@@ -55,6 +55,47 @@ def test_a_wrong_edge_shows_in_its_cameras_inputs():
     assert ci.edge_x[0, 9] > np.log1p(30.0) / 3.0 and ci.edge_x[0, 10] == 0.0
     k = [tuple(e) for e in edges.tolist()].index((2, 3))
     assert ci.edge_x[k, 9] < 1e-3 and ci.node_x[0, 18] < 1.0 and ci.node_x[2, 18] < 1.0
+
+
+def test_every_start_agrees_on_an_exact_graph():
+    edges, rel, support, R, centres, dirs = _graph(n=6)
+    a = start_agreement(6, edges, rel, support[:, 0], R)
+    assert a.shape == (6, 4)
+    assert np.allclose(a[:, 0], 1.0) and np.allclose(a[:, 1], 0.0, atol=1e-3)  # every start finds R, gauge aside
+    assert np.allclose(a[:, 2], np.log1p(1) / 3.0)  # one distinct solution
+    assert (a[:, 3] > np.log1p(1) / 3.0).all()  # a complete graph has many spanning trees
+
+
+def test_a_camera_the_starts_disagree_on():
+    """Camera 5 hangs on two pairs that put it in two places 90 degrees apart, the weaker one of them
+    confirmed by nothing: starts through the one or the other pair place it differently."""
+    n = 6
+    R = Rotation.random(n, random_state=3).as_matrix()
+    edges = [(i, j) for i in range(5) for j in range(i + 1, 5)] + [(0, 5), (1, 5)]
+    rel = [R[j] @ R[i].T for i, j in edges]
+    off = Rotation.from_rotvec([0.0, np.radians(90.0), 0.0]).as_matrix()
+    rel[-1] = R[5] @ off @ R[1].T  # (1, 5) puts camera 5 90 deg away from where (0, 5) does
+    inl = np.r_[np.full(10, 400.0), 60.0, 50.0]
+    a = start_agreement(n, np.array(edges), np.array(rel), inl, R)
+    assert np.allclose(a[:5, 0], 1.0)  # the five well-held cameras agree under every start
+    assert a[5, 0] < 1.0 and a[5, 1] > np.log1p(45.0) / 3.0  # camera 5 does not
+    assert a[0, 2] > np.log1p(1) / 3.0  # more than one distinct solution
+
+
+def test_start_agreement_of_tiny_or_unconnected_components():
+    edges, rel, support, R, centres, dirs = _graph(n=4)
+    two = start_agreement(2, edges[:1], rel[:1], support[:1, 0], R[:2])
+    assert np.allclose(two[:, 0], 1.0) and np.allclose(two[:, 1], 0.0)
+    keep = [0, 1]  # (0, 1), (0, 2): camera 3 unconnected
+    loose = start_agreement(4, edges[keep], rel[keep], support[keep, 0], R)
+    assert np.allclose(loose[:, 0], 1.0) and np.allclose(loose[:, 2], np.log1p(1) / 3.0)
+
+
+def test_start_agreement_is_deterministic():
+    edges, rel, support, R, centres, dirs = _graph(n=7, wrong_edge=2, seed=4)
+    a = start_agreement(7, edges, rel, support[:, 0], R)
+    b = start_agreement(7, edges, rel, support[:, 0], R)
+    assert np.array_equal(a, b)
 
 
 def test_a_camera_without_edges():

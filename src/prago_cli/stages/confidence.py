@@ -7,7 +7,11 @@ Inputs (:func:`confidence_inputs`), all observable at run time, per component af
   averaged rotations, and its direction's residual against BATA's centres;
 * per camera: aggregates of its edges (degree, inlier mass, the strongest and second-strongest edge, how
   much of its support the averaged rotations agree with), the rotation cycles (triangles) through it, and
-  whether it lies outside the largest part that strong pairs hold together or is weakly constrained.
+  whether it lies outside the largest part that strong pairs hold together or is weakly constrained;
+* per camera, the stability of its rotation under other starts of the averaging: ``SPREAD_STARTS`` spanning trees
+  of the component's pairs, each followed by the robust IRLS (:mod:`prago_cli.stages.rotation_averaging`'s own
+  functions, its default config), and the share of those solutions that place the camera as the averaged
+  rotations do (:func:`start_agreement`).
 
 The model (:class:`ConfidenceParams`, :func:`predict`) is a small message-passing network over the view
 graph: an input layer, ``R`` rounds of messages along the edges (mean over neighbours), a logistic output.
@@ -20,6 +24,7 @@ Entry points: :func:`confidence_inputs`, :func:`predict`, :func:`load_params`.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +33,10 @@ import numpy as np
 CONFIDENCE_WARN_BELOW = 0.5  # the run summary warns about registered images under this confidence
 CONSISTENT_DEG = 3.0  # an edge (or a rotation cycle) within this many degrees agrees with the averaged rotations
 MAX_TRIANGLE_NEIGHBOURS = 16  # cycles through a camera: among its strongest edges only (bounded cost on large graphs)
-NODE_FEATURES = 25
+NODE_FEATURES = 29
+SPREAD_STARTS = 12  # averaging starts behind start_agreement (the run's own averaging tries 32; 12 keep the stage cheap)
+SPREAD_AGREE_DEG = 5.0  # a start's solution places a camera as the averaged rotations do within this many degrees
+SPREAD_CLOSE_SCORE = 0.8  # alternatives whose consensus score is at least this share of the best one's
 EDGE_FEATURES = 13
 SUPPORT_COLUMNS = 5
 WEIGHTS_FILE = "confidence.npz"
@@ -86,9 +94,11 @@ def confidence_inputs(
     averaged rotations, BATA's direction residual, and the rotation triangles through the edge (smallest cycle
     error, how many agree). Node inputs: aggregates of the camera's edges (degree, inlier mass, strongest and
     second-strongest, smallest and second-smallest residual, consistent edges and their mass, the strongest
-    consistent edge, the share of its edges from the affine pass), the triangles through it, its part and constraint, and the
+    consistent edge, the share of its edges from the affine pass), the triangles through it, its part and constraint, the
     component's own statistics (size, median residual, share of consistent edges, median inliers, share outside
-    the main part, median direction residual)."""
+    the main part, median direction residual), and its stability under other averaging starts
+    (:func:`start_agreement`: the share of starts that agree on it, its largest disagreement under a
+    well-scoring alternative, the distinct solutions and the distinct starts)."""
     edge_index = np.asarray(edge_index, dtype=np.int64).reshape(-1, 2)
     E = len(edge_index)
     sup = np.asarray(support, dtype=np.float64).reshape(E, SUPPORT_COLUMNS)
@@ -168,7 +178,65 @@ def confidence_inputs(
         f[19] = _lg(w[cons].max() if cons.any() else 0.0, 6.0)
         f[23] = _lg(np.sort(r)[1], 3.0) if len(r) > 1 else none
         f[24] = float(np.mean(aff[ks]))
+    node_x[:, 25:29] = start_agreement(n, edge_index, R_rel, inl, R_abs)
     return ConfidenceInputs(node_x.astype(np.float32), edge_index, edge_x.astype(np.float32))
+
+
+def _pairwise_disagreement(R_abs: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """(n,) per camera i: the median over the other cameras j of the angle (deg) between the relative rotations
+    ``R_i R_j^T`` of ``R_abs`` and of ``S`` (both (n, 3, 3) ``cam_from_world``; free of the gauge).
+
+    With ``G_i = R_i^T S_i`` the angle of ``(R_i R_j^T)^T S_i S_j^T`` is that of ``G_j G_i^T``, whose trace is the
+    elementwise product of ``G_i`` and ``G_j``."""
+    n = len(R_abs)
+    G = (np.swapaxes(R_abs, -1, -2) @ S).reshape(n, 9)
+    ang = np.degrees(np.arccos(np.clip((G @ G.T - 1.0) / 2.0, -1.0, 1.0)))
+    ang[np.arange(n), np.arange(n)] = np.nan
+    return np.nanmedian(ang, axis=1)
+
+
+def start_agreement(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inliers: np.ndarray, R_abs: np.ndarray) -> np.ndarray:
+    """(n, 4) node inputs: how stable each camera's averaged rotation is under other starts of the averaging.
+
+    ``SPREAD_STARTS`` spanning trees of the component's pairs (inlier weights, seed 0: the maximum tree, then
+    randomly perturbed ones), each followed by the robust IRLS of the rotation averaging stage (its default config,
+    L1 steps for the maximum tree only, as :func:`~prago_cli.stages.rotation_averaging.average_rotations` does),
+    give one solution per start. Columns: the share of starts whose solution places the camera within
+    ``SPREAD_AGREE_DEG`` of ``R_abs`` (:func:`_pairwise_disagreement`); the largest such disagreement among the
+    starts whose consensus score is at least ``SPREAD_CLOSE_SCORE`` of the best (log-scaled); the distinct
+    solutions and the distinct starts (log-scaled). Components of one or two cameras, or whose pairs do not
+    connect them: agreement 1, no disagreement, one solution, one start."""
+    from prago_cli.stages import rotation_averaging as ra
+
+    out = np.zeros((n, 4))
+    out[:, 0] = 1.0
+    out[:, 2] = out[:, 3] = _lg(1.0, 3.0)
+    edge_index = np.asarray(edge_index, dtype=np.int64).reshape(-1, 2)
+    if n < 3 or len(edge_index) < n - 1:
+        return out
+    w = np.maximum(np.asarray(inliers, dtype=np.float64), 1.0)
+    trees = ra.spanning_tree_hypotheses(n, edge_index, w, SPREAD_STARTS, 0)
+    if len(trees[0]) != n - 1:  # the pairs do not connect the component
+        return out
+    cfg = ra.RotationAveragingConfig()
+    no_l1 = dataclasses.replace(cfg, l1_iters=0)
+    wn = w / w.mean()
+    ref = int(np.argmax(np.bincount(edge_index.ravel(), weights=np.r_[wn, wn], minlength=n)))
+    dis, cons, solutions = [], [], []
+    for k, tree in enumerate(trees):
+        init = ra.spanning_tree_init(n, edge_index[tree], R_rel[tree], w[tree], ref)
+        S = ra.irls_rotation_averaging(n, edge_index, R_rel, w, cfg if k == 0 else no_l1, init=init)
+        dis.append(_pairwise_disagreement(R_abs, S))
+        cons.append(ra.consensus_score(S, edge_index, R_rel, w))
+        if not any(ra._same_solution(S, T) for T in solutions):
+            solutions.append(S)
+    dis_a, cons_a = np.array(dis), np.array(cons)
+    close = cons_a >= SPREAD_CLOSE_SCORE * cons_a.max()
+    out[:, 0] = np.mean(dis_a < SPREAD_AGREE_DEG, axis=0)
+    out[:, 1] = _lg(np.max(np.where(close[:, None], dis_a, 0.0), axis=0), 3.0)
+    out[:, 2] = _lg(len(solutions), 3.0)
+    out[:, 3] = _lg(len(trees), 3.0)
+    return out
 
 
 def _cycle_errors(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inl: np.ndarray,
@@ -229,8 +297,14 @@ class ConfidenceParams:
 
 
 def load_params(path: Path) -> ConfidenceParams:
+    """The weights of ``path``; a ValueError if they were trained on another set of inputs than this code computes."""
     with np.load(path, allow_pickle=False) as z:
-        return ConfidenceParams({k: np.asarray(z[k], dtype=np.float64) for k in z.files})
+        params = ConfidenceParams({k: np.asarray(z[k], dtype=np.float64) for k in z.files})
+    widths = (params.arrays["mean_x"].shape, params.arrays["mean_e"].shape)
+    if widths != ((NODE_FEATURES,), (EDGE_FEATURES,)):
+        raise ValueError(f"{path}: weights for {widths[0][0]} node and {widths[1][0]} edge inputs, this code computes "
+                         f"{NODE_FEATURES} and {EDGE_FEATURES} (retrain with prago train-confidence)")
+    return params
 
 
 def predict(params: ConfidenceParams, inputs: ConfidenceInputs) -> np.ndarray:
