@@ -91,6 +91,22 @@ def test_start_agreement_of_tiny_or_unconnected_components():
     assert np.allclose(loose[:, 0], 1.0) and np.allclose(loose[:, 2], np.log1p(1) / 3.0)
 
 
+def test_start_agreement_takes_fewer_starts_on_large_components():
+    from prago_cli.stages.confidence import SPREAD_LARGE_ABOVE, SPREAD_STARTS, SPREAD_STARTS_LARGE
+
+    rng = np.random.default_rng(1)
+    n = SPREAD_LARGE_ABOVE + 1
+    R = Rotation.random(n, random_state=2).as_matrix()
+    edges = np.array(sorted({(i, i + 1) for i in range(n - 1)} | {(i, (i + 5) % n) if i + 5 < n else (i + 5 - n, i) for i in range(n)}))
+    rel = np.array([R[j] @ R[i].T for i, j in edges])
+    inl = rng.integers(50, 500, len(edges)).astype(float)
+    large = start_agreement(n, edges, rel, inl, R)
+    small = start_agreement(n - 1, edges[(edges < n - 1).all(1)], rel[(edges < n - 1).all(1)], inl[(edges < n - 1).all(1)], R[:-1])
+    assert np.allclose(large[:, 3], np.log1p(SPREAD_STARTS_LARGE) / 3.0)
+    assert np.allclose(small[:, 3], np.log1p(SPREAD_STARTS) / 3.0)
+    assert np.allclose(large[:, 0], 1.0)
+
+
 def test_start_agreement_is_deterministic():
     edges, rel, support, R, centres, dirs = _graph(n=7, wrong_edge=2, seed=4)
     a = start_agreement(7, edges, rel, support[:, 0], R)

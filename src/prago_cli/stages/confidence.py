@@ -35,6 +35,8 @@ CONSISTENT_DEG = 3.0  # an edge (or a rotation cycle) within this many degrees a
 MAX_TRIANGLE_NEIGHBOURS = 16  # cycles through a camera: among its strongest edges only (bounded cost on large graphs)
 NODE_FEATURES = 29
 SPREAD_STARTS = 12  # averaging starts behind start_agreement (the run's own averaging tries 32; 12 keep the stage cheap)
+SPREAD_STARTS_LARGE = 4  # ... on components of more than SPREAD_LARGE_ABOVE cameras, where each start costs
+SPREAD_LARGE_ABOVE = 64  # a second or so (dino, 300 cameras: 4.5 s for 12 starts); beyond the training graphs' 30 anyway
 SPREAD_AGREE_DEG = 5.0  # a start's solution places a camera as the averaged rotations do within this many degrees
 SPREAD_CLOSE_SCORE = 0.8  # alternatives whose consensus score is at least this share of the best one's
 EDGE_FEATURES = 13
@@ -198,7 +200,8 @@ def _pairwise_disagreement(R_abs: np.ndarray, S: np.ndarray) -> np.ndarray:
 def start_agreement(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inliers: np.ndarray, R_abs: np.ndarray) -> np.ndarray:
     """(n, 4) node inputs: how stable each camera's averaged rotation is under other starts of the averaging.
 
-    ``SPREAD_STARTS`` spanning trees of the component's pairs (inlier weights, seed 0: the maximum tree, then
+    ``SPREAD_STARTS`` spanning trees of the component's pairs (``SPREAD_STARTS_LARGE`` above ``SPREAD_LARGE_ABOVE``
+    cameras; inlier weights, seed 0: the maximum tree, then
     randomly perturbed ones), each followed by the robust IRLS of the rotation averaging stage (its default config,
     L1 steps for the maximum tree only, as :func:`~prago_cli.stages.rotation_averaging.average_rotations` does),
     give one solution per start. Columns: the share of starts whose solution places the camera within
@@ -215,7 +218,7 @@ def start_agreement(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inliers: 
     if n < 3 or len(edge_index) < n - 1:
         return out
     w = np.maximum(np.asarray(inliers, dtype=np.float64), 1.0)
-    trees = ra.spanning_tree_hypotheses(n, edge_index, w, SPREAD_STARTS, 0)
+    trees = ra.spanning_tree_hypotheses(n, edge_index, w, SPREAD_STARTS if n <= SPREAD_LARGE_ABOVE else SPREAD_STARTS_LARGE, 0)
     if len(trees[0]) != n - 1:  # the pairs do not connect the component
         return out
     cfg = ra.RotationAveragingConfig()
