@@ -226,3 +226,13 @@ def test_shipped_weights_clamp_a_large_component_to_the_training_range():
     p_big = predict(params, ConfidenceInputs(big.astype(np.float32), ei, ex))
     p_most = predict(params, ConfidenceInputs(most.astype(np.float32), ei, ex))
     assert np.allclose(p_big, p_most, atol=1e-7) and p_big.min() > 1e-3
+
+
+def test_weights_for_other_inputs_are_refused(tmp_path):
+    """Weights trained before the inputs changed (25 node inputs) are refused with a message that says so."""
+    with np.load(WEIGHTS / "confidence_v1.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["mean_x"] = arrays["mean_x"][:25]
+    np.savez(tmp_path / "old.npz", **arrays)
+    with pytest.raises(ValueError, match=f"weights for 25 node and {EDGE_FEATURES} edge inputs, this code computes {NODE_FEATURES}"):
+        load_params(tmp_path / "old.npz")

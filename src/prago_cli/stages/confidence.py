@@ -231,7 +231,7 @@ def start_agreement(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inliers: 
         S = ra.irls_rotation_averaging(n, edge_index, R_rel, w, cfg if k == 0 else no_l1, init=init)
         dis.append(_pairwise_disagreement(R_abs, S))
         cons.append(ra.consensus_score(S, edge_index, R_rel, w))
-        if not any(ra._same_solution(S, T) for T in solutions):
+        if not any(ra.same_solution(S, T) for T in solutions):
             solutions.append(S)
     dis_a, cons_a = np.array(dis), np.array(cons)
     close = cons_a >= SPREAD_CLOSE_SCORE * cons_a.max()

@@ -344,7 +344,7 @@ def average_rotations(
         # L1 steps pull every start towards the same (weighted-median) basin: only the maximum
         # spanning tree gets them, the other starts keep their own basin for the score to judge
         R = irls_rotation_averaging(n, edges, rel, w, cfg if k == 0 else no_l1, init=init)
-        if not any(_same_solution(R, S) for S in solutions):
+        if not any(same_solution(R, S) for S in solutions):
             solutions.append(R)
         if progress is not None:
             progress(k + 1, len(trees))
@@ -361,7 +361,7 @@ def average_rotations(
     return solutions[int(np.argmax(scores))]
 
 
-def _same_solution(A: np.ndarray, B: np.ndarray, tol_deg: float = 0.5) -> bool:
+def same_solution(A: np.ndarray, B: np.ndarray, tol_deg: float = 0.5) -> bool:
     """True when two solutions agree up to the gauge (relative rotations within ``tol_deg``)."""
     G = np.swapaxes(A, -1, -2) @ B  # R_i^A^T R_i^B: equal for all i when B = A G
     d = so3_log(np.swapaxes(G[0], -1, -2)[None] @ G)
