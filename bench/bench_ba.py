@@ -1,6 +1,7 @@
 """Bundle adjustment from prago's start against COLMAP's global mapper with its own bundle adjustment (issue #20).
 
-    python bench/bench_ba.py [--sets tum fountain fountain_sizes templeRing dtu_scan65 ethiopianHead]
+    python bench/bench_ba.py [--sets tum fountain fountain_sizes templeRing dtu_scan65 ethiopianHead fox dino dinoRing
+                              moldGoldCape co3d_apple]
                              [--limit N] [--per-scene 5] [--prago-args "--set K=V ..."] [--json FILE] [--reuse]
     python bench/bench_ba.py --from-ground-truth [--sets tum fountain]   # after a run of the first form
 
@@ -26,7 +27,8 @@ fixed, as ``--bundle-adjust``'s first round): where the observations' own optimu
 
 Sets: ``tum`` / ``fountain``: the 20 seeded 8-image subsets of ``../shared/data/<set>/subsets.json``;
 ``fountain_sizes``: fountain's first 5, 8 and all 11 images; a ``real_train`` scene name: ``--per-scene`` graphs
-of 8 consecutive images (in name order, evenly spaced starts) with boxes from ``prago detect`` (cached).
+of 8 consecutive images (in name order, evenly spaced starts) with boxes from ``prago detect`` (cached). By default
+every real_train scene (since 2026-12-25; before, templeRing, dtu_scan65 and ethiopianHead only).
 """
 
 from __future__ import annotations
@@ -211,7 +213,8 @@ def ba_from_ground_truth(set_name: str, args) -> list[tuple[str, float, float]]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sets", nargs="+", default=["tum", "fountain", "fountain_sizes", "templeRing", "dtu_scan65", "ethiopianHead"])
+    ap.add_argument("--sets", nargs="+", default=["tum", "fountain", "fountain_sizes", "templeRing", "dtu_scan65", "ethiopianHead",
+                                                  "fox", "dino", "dinoRing", "moldGoldCape", "co3d_apple"])
     ap.add_argument("--limit", type=int, default=None, help="first N subsets of tum / fountain")
     ap.add_argument("--per-scene", type=int, default=5, help="graphs per real_train scene")
     ap.add_argument("--workdir", type=Path, default=ROOT / ".bench_cache" / "ba")
