@@ -24,7 +24,6 @@ Entry points: :func:`confidence_inputs`, :func:`predict`, :func:`load_params`.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -202,9 +201,9 @@ def start_agreement(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inliers: 
 
     ``SPREAD_STARTS`` spanning trees of the component's pairs (``SPREAD_STARTS_LARGE`` above ``SPREAD_LARGE_ABOVE``
     cameras; inlier weights, seed 0: the maximum tree, then
-    randomly perturbed ones), each followed by the robust IRLS of the rotation averaging stage (its default config,
-    L1 steps for the maximum tree only, as :func:`~prago_cli.stages.rotation_averaging.average_rotations` does),
-    give one solution per start. Columns: the share of starts whose solution places the camera within
+    randomly perturbed ones), each followed by the robust IRLS of the rotation averaging stage with its default
+    config (:func:`~prago_cli.stages.rotation_averaging.spanning_tree_starts`, the starts of
+    :func:`~prago_cli.stages.rotation_averaging.average_rotations`), give one solution per start. Columns: the share of starts whose solution places the camera within
     ``SPREAD_AGREE_DEG`` of ``R_abs`` (:func:`_pairwise_disagreement`); the largest such disagreement among the
     starts whose consensus score is at least ``SPREAD_CLOSE_SCORE`` of the best (log-scaled); the distinct
     solutions and the distinct starts (log-scaled). Components of one or two cameras, or whose pairs do not
@@ -218,27 +217,17 @@ def start_agreement(n: int, edge_index: np.ndarray, R_rel: np.ndarray, inliers: 
     if n < 3 or len(edge_index) < n - 1:
         return out
     w = np.maximum(np.asarray(inliers, dtype=np.float64), 1.0)
-    trees = ra.spanning_tree_hypotheses(n, edge_index, w, SPREAD_STARTS if n <= SPREAD_LARGE_ABOVE else SPREAD_STARTS_LARGE, 0)
-    if len(trees[0]) != n - 1:  # the pairs do not connect the component
+    if len(ra.spanning_tree_hypotheses(n, edge_index, w, 1)[0]) != n - 1:  # the pairs do not connect the component
         return out
-    cfg = ra.RotationAveragingConfig()
-    no_l1 = dataclasses.replace(cfg, l1_iters=0)
-    wn = w / w.mean()
-    ref = int(np.argmax(np.bincount(edge_index.ravel(), weights=np.r_[wn, wn], minlength=n)))
-    dis, cons, solutions = [], [], []
-    for k, tree in enumerate(trees):
-        init = ra.spanning_tree_init(n, edge_index[tree], R_rel[tree], w[tree], ref)
-        S = ra.irls_rotation_averaging(n, edge_index, R_rel, w, cfg if k == 0 else no_l1, init=init)
-        dis.append(_pairwise_disagreement(R_abs, S))
-        cons.append(ra.consensus_score(S, edge_index, R_rel, w))
-        if not any(ra.same_solution(S, T) for T in solutions):
-            solutions.append(S)
-    dis_a, cons_a = np.array(dis), np.array(cons)
+    num = SPREAD_STARTS if n <= SPREAD_LARGE_ABOVE else SPREAD_STARTS_LARGE
+    _, starts = ra.spanning_tree_starts(n, edge_index, R_rel, w, ra.RotationAveragingConfig(), num, 0)
+    dis_a = np.array([_pairwise_disagreement(R_abs, S) for S in starts])
+    cons_a = np.array([ra.consensus_score(S, edge_index, R_rel, w) for S in starts])
     close = cons_a >= SPREAD_CLOSE_SCORE * cons_a.max()
     out[:, 0] = np.mean(dis_a < SPREAD_AGREE_DEG, axis=0)
     out[:, 1] = _lg(np.max(np.where(close[:, None], dis_a, 0.0), axis=0), 3.0)
-    out[:, 2] = _lg(len(solutions), 3.0)
-    out[:, 3] = _lg(len(trees), 3.0)
+    out[:, 2] = _lg(len(ra.distinct_solutions(starts)), 3.0)
+    out[:, 3] = _lg(len(starts), 3.0)
     return out
 
 

@@ -333,21 +333,8 @@ def average_rotations(
         # GLOMAP can refuse tiny graphs; the robust IRLS path always answers
     elif cfg.method not in ("irls", "auto", "prago"):
         raise ValueError(f"unknown rotation averaging method {cfg.method!r} (irls | glomap; prago runs on top of irls)")
-    trees = spanning_tree_hypotheses(n, edges, w, cfg.num_hypotheses, seed)
-    w_norm = w / w.mean()
-    degree = np.bincount(edges.ravel(), weights=np.r_[w_norm, w_norm], minlength=n)
-    ref = int(np.argmax(degree))
-    solutions: list[np.ndarray] = []
-    no_l1 = dataclasses.replace(cfg, l1_iters=0)
-    for k, tree in enumerate(trees):
-        init = spanning_tree_init(n, edges[tree], rel[tree], w[tree], ref)
-        # L1 steps pull every start towards the same (weighted-median) basin: only the maximum
-        # spanning tree gets them, the other starts keep their own basin for the score to judge
-        R = irls_rotation_averaging(n, edges, rel, w, cfg if k == 0 else no_l1, init=init)
-        if not any(same_solution(R, S) for S in solutions):
-            solutions.append(R)
-        if progress is not None:
-            progress(k + 1, len(trees))
+    _, starts = spanning_tree_starts(n, edges, rel, w, cfg, cfg.num_hypotheses, seed, progress)
+    solutions = distinct_solutions(starts)
     if len(solutions) == 1:
         return solutions[0]
     if score is not None and n >= cfg.finalists_min_cameras and len(solutions) > cfg.finalists:
@@ -359,6 +346,38 @@ def average_rotations(
     scorer = score if score is not None else (lambda R: consensus_score(R, edges, rel, w))
     scores = [scorer(R) for R in solutions]
     return solutions[int(np.argmax(scores))]
+
+
+def spanning_tree_starts(
+    n: int, edges: np.ndarray, rel: np.ndarray, w: np.ndarray, cfg: RotationAveragingConfig, num: int, seed: int,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The robust averaging started from each of ``num`` spanning trees (:func:`spanning_tree_hypotheses`):
+    ``(trees, solutions)``, one (n, 3, 3) solution per distinct tree, in the trees' order. ``w`` (E,) the edge
+    weights. The gauge is fixed by the best-connected camera; ``progress(done, total)`` after each start."""
+    trees = spanning_tree_hypotheses(n, edges, w, num, seed)
+    w_norm = w / w.mean()
+    degree = np.bincount(edges.ravel(), weights=np.r_[w_norm, w_norm], minlength=n)
+    ref = int(np.argmax(degree))
+    no_l1 = dataclasses.replace(cfg, l1_iters=0)
+    solutions: list[np.ndarray] = []
+    for k, tree in enumerate(trees):
+        init = spanning_tree_init(n, edges[tree], rel[tree], w[tree], ref)
+        # L1 steps pull every start towards the same (weighted-median) basin: only the maximum
+        # spanning tree gets them, the other starts keep their own basin for the score to judge
+        solutions.append(irls_rotation_averaging(n, edges, rel, w, cfg if k == 0 else no_l1, init=init))
+        if progress is not None:
+            progress(k + 1, len(trees))
+    return trees, solutions
+
+
+def distinct_solutions(solutions: list[np.ndarray]) -> list[np.ndarray]:
+    """The solutions that differ from every earlier one (:func:`same_solution`), in order."""
+    out: list[np.ndarray] = []
+    for R in solutions:
+        if not any(same_solution(R, S) for S in out):
+            out.append(R)
+    return out
 
 
 def same_solution(A: np.ndarray, B: np.ndarray, tol_deg: float = 0.5) -> bool:
