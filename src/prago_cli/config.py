@@ -23,6 +23,7 @@ from prago_cli.io.cameras import CamerasConfig
 from prago_cli.networks.apply import NetworksConfig
 from prago_cli.stages.box_association import BoxAssociationConfig
 from prago_cli.stages.bundle_adjustment import BundleAdjustConfig
+from prago_cli.stages.registration import RegistrationConfig
 from prago_cli.stages.features import FeaturesConfig, MatchingConfig
 from prago_cli.stages.pairs import PairsConfig
 from prago_cli.stages.rotation_averaging import RotationAveragingConfig
@@ -55,6 +56,7 @@ class RunConfig:
     positioning: PointPositioningConfig = field(default_factory=PointPositioningConfig)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     bundle_adjust: BundleAdjustConfig = field(default_factory=BundleAdjustConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     networks: NetworksConfig = field(default_factory=NetworksConfig)
 
     def __post_init__(self) -> None:

@@ -683,8 +683,9 @@ def _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg: 
 
 
 def _bundle_adjust(models: list[ModelResult], images: list[ImageInfo], ev: Evidence, cfg: RunConfig):
-    """BA, then re-triangulate all pairs with the refined poses (as a global mapper does), then BA again.
-    Returns (models, cameras: refined where intrinsics were refined)."""
+    """BA, then re-triangulate all pairs with the refined poses (as a global mapper does), then BA again. Before the
+    first re-triangulation, cameras the adjustment could not bring back are placed again by PnP on the adjusted points
+    (``registration``). Returns (models, cameras: refined where intrinsics were refined)."""
     from prago_cli.stages.bundle_adjustment import bundle_adjust_model
 
     out = []
@@ -694,15 +695,37 @@ def _bundle_adjust(models: list[ModelResult], images: list[ImageInfo], ev: Evide
             m, cameras = bundle_adjust_model(m, images, cameras, features, cfg.bundle_adjust)
             if r == cfg.bundle_adjust.retriangulation_rounds:
                 break
-            seeds = {e: ev.pairs[e].inlier_matches for e in m.edges if e in ev.pairs}
-            # the keypoints normalised with the adjusted intrinsics (where they were refined, ev.normalised's are stale)
-            normalised = list(ev.normalised)
-            for k in m.image_ids:
-                normalised[k] = normalise_keypoints(cameras[k], features[k].keypoints)
-            xyz, kept, errors, _, _ = triangulate_model(m.image_ids, m.cam_from_world, seeds, ev.matches, cameras, features, normalised, cfg)
-            m = ModelResult(m.image_ids, m.cam_from_world, xyz, _track_colours(kept, features), errors, kept, m.edges, dict(m.stats), dict(m.confidence))
+            poses = m.cam_from_world
+            if r == 0:
+                poses = _reregister(m, images, cameras, ev, cfg)
+            m = _retriangulate(m, poses, cameras, ev, cfg)
         out.append(m)
     return out, cameras
+
+
+def _retriangulate(m: ModelResult, cam_from_world: dict, cameras: list[CameraSpec], ev: Evidence, cfg: RunConfig) -> ModelResult:
+    """The model's tracks built again from its pairs with the given poses (and ``cameras``' intrinsics)."""
+    features = ev.features
+    seeds = {e: ev.pairs[e].inlier_matches for e in m.edges if e in ev.pairs}
+    # the keypoints normalised with the adjusted intrinsics (where they were refined, ev.normalised's are stale)
+    normalised = list(ev.normalised)
+    for k in m.image_ids:
+        normalised[k] = normalise_keypoints(cameras[k], features[k].keypoints)
+    xyz, kept, errors, _, _ = triangulate_model(m.image_ids, cam_from_world, seeds, ev.matches, cameras, features, normalised, cfg)
+    return ModelResult(m.image_ids, dict(cam_from_world), xyz, _track_colours(kept, features), errors, kept, m.edges, dict(m.stats),
+                       dict(m.confidence))
+
+
+def _reregister(m: ModelResult, images: list[ImageInfo], cameras: list[CameraSpec], ev: Evidence, cfg: RunConfig) -> dict:
+    """The model's poses, with the cameras that explain few of their 2D-3D correspondences placed again by PnP on the
+    model's points (:mod:`stages.registration`); what moved goes to ``m.stats["reregistered"]``."""
+    from prago_cli.stages.registration import reregister_cameras
+
+    reg = reregister_cameras(m, cameras, ev.features, ev.matches, cfg.registration, cfg.seed)
+    if reg.replaced:
+        m.stats["reregistered"] = [{"image": images[k].name, "inliers_before": reg.inliers_before[k], "inliers_after": reg.inliers_after[k],
+                                    "correspondences": reg.correspondences[k]} for k in reg.replaced]
+    return reg.cam_from_world
 
 
 def _clean_tracks(models: list[ModelResult], images: list[ImageInfo], ev: Evidence, cfg: RunConfig) -> list[ModelResult]:
@@ -715,14 +738,33 @@ def _clean_tracks(models: list[ModelResult], images: list[ImageInfo], ev: Eviden
     out = []
     for m, a in zip(models, adjusted):
         poses = {k: m.cam_from_world[k] for k in m.image_ids}
+        index = {im.name: k for k, im in enumerate(images)}
+        moved = [index[r["image"]] for r in a.stats.get("reregistered", [])]
+        if moved:  # a camera placed again by PnP: its adjusted pose, brought into this model's frame
+            poses.update(_into_frame(a.cam_from_world, poses, moved))
         xyz, kept, errors = triangulate_fixed_tracks(a.tracks, ev.cameras, [f.keypoints for f in ev.features], ev.normalised, poses)
         stats = dict(m.stats)
+        if moved:
+            stats["reregistered"] = a.stats["reregistered"]
         stats.update(num_points3D=int(len(xyz)), clean_tracks=True,
                      clean_tracks_points_behind=int(len(a.tracks) - len(kept)),
                      clean_tracks_adjusted_reprojection_error_px=a.stats.get("ba_mean_reprojection_error_after_px"))  # what BA reaches
-        out.append(ModelResult(m.image_ids, m.cam_from_world, xyz, _track_colours(kept, ev.features), errors, kept, m.edges, stats,
+        out.append(ModelResult(m.image_ids, poses, xyz, _track_colours(kept, ev.features), errors, kept, m.edges, stats,
                                dict(m.confidence)))
     return out
+
+
+def _into_frame(adjusted: dict[int, Rigid3], initial: dict[int, Rigid3], moved: list[int]) -> dict[int, Rigid3]:
+    """The poses of ``moved`` from ``adjusted``'s world into ``initial``'s, by the similarity that maps the adjusted
+    centres of the other cameras onto their initial ones (``X_initial = s R X_adjusted + t``)."""
+    from prago_cli.evaluation import umeyama_sim3
+
+    rest = [k for k in initial if k not in moved]
+    if len(rest) < 3:  # no frame to map through: the initial poses stay
+        return {}
+    s, R, t = umeyama_sim3(np.array([adjusted[k].centre() for k in rest]), np.array([initial[k].centre() for k in rest]))
+    # x_cam = Rc X_adj + tc = Rc R^T (X_init - t) / s + tc; scaled by s (the same image): Rc R^T X_init + (s tc - Rc R^T t)
+    return {k: Rigid3(adjusted[k].R @ R.T, s * adjusted[k].t - adjusted[k].R @ R.T @ t) for k in moved}
 
 
 def _counts(images: list[ImageInfo], active: list[int], features, matches, pairs, graph) -> dict:
