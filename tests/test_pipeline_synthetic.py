@@ -219,3 +219,23 @@ def test_probed_pairs_between_parts_get_the_full_run():
     graph = build_view_graph(6, settled, cfg.view_graph, active=active)
     assert _counts([None] * 6, active, sf.features, matches, settled, graph)["num_pairs_probe_only"] == 1  # (0, 2)
     np.testing.assert_array_equal(settled[(2, 3)].inlier_matches, full.inlier_matches)
+
+
+def test_clean_tracks_bring_a_replaced_pose_into_the_initial_frame():
+    """``--clean-tracks`` writes prago's own poses; a camera that re-registration placed again in the adjusted model
+    is brought into the initial model's frame by the similarity of the other cameras' centres (``_into_frame``)."""
+    from prago_cli.geometry.rigid import Rigid3
+    from prago_cli.geometry.rotations import so3_exp
+    from prago_cli.pipeline import _into_frame
+
+    rng = np.random.default_rng(5)
+    scene = make_scene(rng, n_cams=6, n_points=50)
+    initial = {k: scene.cam_from_world[k] for k in range(6)}
+    # the adjusted world: X_adj = s R X_init + t, so cam_from_world_adj = (Rc R^T, s tc - Rc R^T t) up to the camera's scale s
+    s, R, t = 2.5, so3_exp(np.array([0.2, -0.4, 0.3])), np.array([1.0, -2.0, 0.5])
+    adjusted = {k: Rigid3(p.R @ R.T, s * p.t - p.R @ R.T @ t) for k, p in initial.items()}
+    back = _into_frame(adjusted, {k: p for k, p in initial.items() if k != 4} | {4: Rigid3.identity()}, [4])
+    assert list(back) == [4]
+    assert np.allclose(back[4].R, initial[4].R, atol=1e-9)
+    assert np.allclose(back[4].centre(), initial[4].centre(), atol=1e-9)
+    assert _into_frame(adjusted, {0: initial[0], 1: initial[1], 4: initial[4]}, [4]) == {}  # two cameras fix no frame

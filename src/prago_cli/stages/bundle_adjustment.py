@@ -33,6 +33,7 @@ class BundleAdjustConfig:
     retriangulation_rounds: int = 1  # re-triangulate all pairs with the adjusted poses, then BA again
     max_reproj_error_px: float = 4.0  # observations above this are removed between rounds
     max_iterations: int = 100
+    function_tolerance: float = 0.0  # Ceres': stop when the cost changes by less than this share (0: never on that ground, COLMAP's)
     # without ``enabled``: run the adjustment only to choose the written tracks, and write prago's own poses with
     # them (``prago run --clean-tracks``), so that ``colmap bundle_adjuster`` from the initialisation reaches what
     # ``--bundle-adjust`` reaches (a squared loss on tracks a robust first round has not screened ends elsewhere)
@@ -85,6 +86,7 @@ def _options(cfg: BundleAdjustConfig, refine_intrinsics: bool, robust: bool):
     opts.refine_principal_point = False
     opts.print_summary = False
     opts.ceres.solver_options.max_num_iterations = int(cfg.max_iterations)
+    opts.ceres.solver_options.function_tolerance = float(cfg.function_tolerance)
     # one solver thread: with several, Ceres sums residual blocks in a varying order and two runs of the same
     # input differed in the last bits (measured: fountain subset g006, poses 4e-16, points3D.bin not equal)
     opts.ceres.solver_options.num_threads = 1

@@ -27,7 +27,7 @@ from prago_cli.types import CameraSpec, ImageFeatures, ModelResult
 
 @dataclass(frozen=True)
 class RegistrationConfig:
-    enabled: bool = True  # inside --bundle-adjust / --clean-tracks: re-register cameras by PnP before the adjustment
+    enabled: bool = True  # inside --bundle-adjust / --clean-tracks: re-register cameras by PnP on the adjusted points
     max_error_px: float = 4.0  # a 2D-3D correspondence is an inlier of a pose when it reprojects within this
     min_inliers: int = 30  # a new pose needs at least this many inliers
     min_gain: float = 1.5  # ... and this many times the inliers of the current pose
