@@ -29,6 +29,16 @@ def test_image_status_names_the_model_or_the_reason():
     assert status["im04.png"] == {"model": None, "reason": "no boxes"}
 
 
+def test_a_camera_placed_again_is_marked_and_has_no_confidence():
+    result = _result()
+    model = result.models[0]
+    model.confidence = {0: 0.9, 1: 0.8, 3: 0.7}  # image 2 was placed again: its confidence went with its old pose
+    model.stats["reregistered"] = [{"image": "im02.png", "inliers_before": 3, "inliers_after": 90, "correspondences": 120}]
+    status = image_status(result)
+    assert status["im02.png"] == {"model": 0, "camera": "PINHOLE", "intrinsics": "user", "reregistered": True}
+    assert status["im01.png"]["confidence"] == 0.8 and "reregistered" not in status["im01.png"]
+
+
 def test_run_summary_is_json_ready_and_consistent(tmp_path):
     result = _result()
     out = run_summary(result, [tmp_path / "0"], argv=["prago", "run"])

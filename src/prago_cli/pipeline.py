@@ -723,6 +723,8 @@ def _reregister(m: ModelResult, images: list[ImageInfo], cameras: list[CameraSpe
 
     reg = reregister_cameras(m, cameras, ev.features, ev.matches, cfg.registration, cfg.seed)
     if reg.replaced:
+        # the averaging's confidence spoke of the pose it gave; a camera placed again has none
+        m.confidence = {k: c for k, c in m.confidence.items() if k not in reg.replaced}
         m.stats["reregistered"] = [{"image": images[k].name, "inliers_before": reg.inliers_before[k], "inliers_after": reg.inliers_after[k],
                                     "correspondences": reg.correspondences[k]} for k in reg.replaced]
     return reg.cam_from_world
@@ -750,7 +752,7 @@ def _clean_tracks(models: list[ModelResult], images: list[ImageInfo], ev: Eviden
                      clean_tracks_points_behind=int(len(a.tracks) - len(kept)),
                      clean_tracks_adjusted_reprojection_error_px=a.stats.get("ba_mean_reprojection_error_after_px"))  # what BA reaches
         out.append(ModelResult(m.image_ids, poses, xyz, _track_colours(kept, ev.features), errors, kept, m.edges, stats,
-                               dict(m.confidence)))
+                               {k: c for k, c in m.confidence.items() if k not in moved}))
     return out
 
 

@@ -13,7 +13,7 @@ from prago_cli.types import RunResult
 def image_status(result: RunResult) -> dict[str, dict[str, Any]]:
     """Per image name: the model it is registered in (index into the written models) or why it was left out;
     a registered image also has its ``confidence`` (P(rotation error < 5 deg), 4 decimals) where its model
-    holds one."""
+    holds one, and ``reregistered: true`` where the bundle adjustment placed it again by PnP."""
     out: dict[str, dict[str, Any]] = {}
     where = {k: m_idx for m_idx, m in enumerate(result.models) for k in m.image_ids}
     for k, im in enumerate(result.images):
@@ -22,6 +22,8 @@ def image_status(result: RunResult) -> dict[str, dict[str, Any]]:
             conf = (getattr(result.models[where[k]], "confidence", None) or {}).get(k)
             if conf is not None:
                 out[im.name]["confidence"] = round(float(conf), 4)
+            if any(r["image"] == im.name for r in result.models[where[k]].stats.get("reregistered", [])):
+                out[im.name]["reregistered"] = True  # placed again by PnP in the adjustment (no confidence then)
         else:
             out[im.name] = {"model": None, "reason": result.left_out.get(im.name, "not in any component of 2 or more images")}
     return out

@@ -299,6 +299,9 @@ def test_database_and_bundle_adjust(tmp_path):
     stats = summary["models"][0]["stats"]
     assert stats["ba_mean_reprojection_error_after_px"] < stats["ba_mean_reprojection_error_before_px"]
     assert stats["ba_refined_intrinsics"] is False  # the intrinsics were given
+    assert "reregistered" not in stats  # every camera of the example explains its matches: none is placed again
+    # the adjusted model keeps the averaging's per-camera confidence
+    assert all(0.0 <= info["confidence"] <= 1.0 for info in summary["images"].values())
     database = pycolmap.Database.open(str(db))
     assert database.num_images() == 8 and database.num_keypoints() > 1000
     rec = pycolmap.Reconstruction(str(out / "0"))

@@ -244,6 +244,10 @@ def _render_run(console, result, summary: dict, output: Path, verbose: int) -> N
     if affine.get("pairs"):
         console.print(f"affine-simulated SIFT on the {affine['pairs']} pairs between the parts SIFT left apart "
                       f"({affine['images']} images): {affine['pairs_improved']} better estimates")
+    for m in result.models:
+        for r in m.stats.get("reregistered", []):
+            console.print(f"placed again by PnP in the adjustment: {escape(r['image'])} ({r['inliers_before']} -> {r['inliers_after']} "
+                          f"of {r['correspondences']} matches to the model's points explained)", soft_wrap=True)
     table = Table(title=None, show_edge=False)
     for col in ("model", "images", "points3D", "track length", "reproj. error (px)"):
         table.add_column(col, justify="right")

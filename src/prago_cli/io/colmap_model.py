@@ -72,6 +72,7 @@ def reconstruction_to_model(rec, template: ModelResult) -> ModelResult:
         image_ids=sorted(cam_from_world), cam_from_world=cam_from_world,
         points_xyz=np.array(xyz).reshape(-1, 3), points_rgb=np.array(rgb, dtype=np.uint8).reshape(-1, 3),
         points_error=np.array(err), tracks=tracks, edges=template.edges, stats=dict(template.stats),
+        confidence=dict(template.confidence),
     )
 
 
