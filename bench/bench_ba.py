@@ -14,7 +14,10 @@ Per graph (known intrinsics, the same images for every pipeline), each a fresh p
 - ``colmap bundle_adjuster, --clean-tracks``: the same on ``prago run --clean-tracks``'s ``OUT/0`` (prago's poses,
   with the tracks that ``--bundle-adjust`` keeps);
 - ``GLOMAP + BA``: pycolmap's ``extract_features`` + ``match_exhaustive`` + ``global_mapping`` with its bundle
-  adjustment and retriangulation (``_glomap_process.py --ba``).
+  adjustment and retriangulation (``_glomap_process.py --ba``); its adjustment refines the given focal lengths, as
+  pycolmap's defaults do;
+- ``GLOMAP + BA, intrinsics fixed``: ``global_mapping`` again on the same database, the intrinsics held fixed as
+  prago holds known ones (reported beside the issue's comparison, not instead of it).
 Reported per pipeline: mean rotation error and mean camera-centre error of the graph (``prago eval``'s, after the
 global alignment / Sim(3)), images registered, mean track length, observations and the mean reprojection error of
 the model (pycolmap's). Per set: medians over the graphs where prago and GLOMAP + BA register every image, the
@@ -48,7 +51,26 @@ from bench_vs_glomap import glomap_process, prago_process  # noqa: E402
 
 from prago_cli.evaluation import evaluate_model_dir, find_models  # noqa: E402
 
-PIPELINES = ("prago init", "prago --bundle-adjust", "colmap bundle_adjuster", "colmap bundle_adjuster, --clean-tracks", "GLOMAP + BA")
+PIPELINES = ("prago init", "prago --bundle-adjust", "colmap bundle_adjuster", "colmap bundle_adjuster, --clean-tracks", "GLOMAP + BA",
+             "GLOMAP + BA, intrinsics fixed")
+
+
+def glomap_fixed_intrinsics(database: Path, images: Path, out: Path) -> bool:
+    """``global_mapping`` with its bundle adjustment on GLOMAP's own database (the same features and matches), the
+    intrinsics held fixed as prago holds known ones. pycolmap's default adjustment refines the focal lengths and the
+    extra parameters even where they were given (on dino it took fx 3310 -> 2318 and fy 3326 -> 4155)."""
+    import pycolmap
+
+    out.mkdir(parents=True, exist_ok=True)
+    opts = pycolmap.GlobalPipelineOptions()
+    opts.random_seed = 0
+    opts.mapper.bundle_adjustment.refine_focal_length = False
+    opts.mapper.bundle_adjustment.refine_extra_params = False
+    opts.mapper.bundle_adjustment.refine_principal_point = False
+    try:
+        return bool(pycolmap.global_mapping(database, images, out, opts))
+    except Exception:  # noqa: BLE001 - nothing reconstructed
+        return False
 
 
 def model_stats(model_dir: Path) -> dict:
@@ -107,6 +129,10 @@ def run_graph(images: Path, boxes: Path, gt: Path, names: list[str], model: str,
     done = reuse and (work / "glomap" / "sparse").is_dir()
     g = {} if done else glomap_process(images, work / "glomap", model, params, ba=True)
     out["GLOMAP + BA"] = score(gt, work / "glomap" / "sparse", names) if "error" not in g else {"registered": 0.0}
+    fixed = work / "glomap_fixed"
+    done = reuse and fixed.is_dir()
+    ok = done or ((work / "glomap" / "database.db").is_file() and glomap_fixed_intrinsics(work / "glomap" / "database.db", images, fixed))
+    out["GLOMAP + BA, intrinsics fixed"] = score(gt, fixed, names) if ok else {"registered": 0.0}
     return out
 
 
@@ -144,6 +170,9 @@ def summarise(name: str, rows: list[dict]) -> dict:
     if both:
         s["ratio_rot"] = s["prago --bundle-adjust|rot_deg"] / s["GLOMAP + BA|rot_deg"]
         s["ratio_pos"] = s["prago --bundle-adjust|pos"] / s["GLOMAP + BA|pos"]
+        fx = "GLOMAP + BA, intrinsics fixed"
+        s["ratio_rot_fixed"] = None if not s[fx + "|rot_deg"] else s["prago --bundle-adjust|rot_deg"] / s[fx + "|rot_deg"]
+        s["ratio_pos_fixed"] = None if not s[fx + "|pos"] else s["prago --bundle-adjust|pos"] / s[fx + "|pos"]
         c = s["colmap bundle_adjuster|rot_deg"]
         s["colmap_vs_ba_rot"] = None if c is None else c / s["prago --bundle-adjust|rot_deg"]
         c = s["colmap bundle_adjuster, --clean-tracks|rot_deg"]
@@ -161,12 +190,13 @@ def print_tables(summaries: list[dict]) -> None:
             print(f"| {s['set']} | {s['graphs']} ({s['both_register']}) | {p} | {f(s[p + '|rot_deg'])} | {f(s[p + '|pos'], 4)} "
                   f"| {f(s[p + '|track_length'], 2)} | {f(s[p + '|observations'], 0)} | {f(s[p + '|reproj_px'], 3)} |")
     print()
-    print("| set | prago --bundle-adjust / GLOMAP + BA: rotation | centre | colmap bundle_adjuster / --bundle-adjust: rotation "
-          "| the same from --clean-tracks | --bundle-adjust worse than its start |")
-    print("|---|---|---|---|---|---|")
+    print("| set | prago --bundle-adjust / GLOMAP + BA: rotation | centre | the same against GLOMAP with intrinsics fixed: rotation "
+          "| centre | colmap bundle_adjuster / --bundle-adjust: rotation | the same from --clean-tracks | --bundle-adjust worse than its start |")
+    print("|---|---|---|---|---|---|---|---|")
     for s in summaries:
         if s["both_register"]:
-            print(f"| {s['set']} | {f(s['ratio_rot'], 2)}x | {f(s['ratio_pos'], 2)}x | {f(s['colmap_vs_ba_rot'], 2)}x "
+            print(f"| {s['set']} | {f(s['ratio_rot'], 2)}x | {f(s['ratio_pos'], 2)}x | {f(s.get('ratio_rot_fixed'), 2)}x "
+                  f"| {f(s.get('ratio_pos_fixed'), 2)}x | {f(s['colmap_vs_ba_rot'], 2)}x "
                   f"| {f(s.get('colmap_clean_vs_ba_rot'), 2)}x | {s['ba_worse']} of {s['both_register']} |")
 
 
