@@ -51,7 +51,10 @@ def correspondences_2d3d(model: ModelResult, image: int, features: list[ImageFea
     of the model that a track holds gives (that match's keypoint in ``image``, the track's point).
 
     Returns (keypoint indices (C,), point indices (C,)), unique pairs, sorted."""
-    point_of = _point_of(model, features)
+    return _correspondences(_point_of(model, features), image, matches)
+
+
+def _correspondences(point_of: dict[int, np.ndarray], image: int, matches: dict[tuple[int, int], np.ndarray]):
     kp, pt = [], []
     for (a, b), m in matches.items():
         if len(m) == 0 or image not in (a, b):
@@ -72,9 +75,12 @@ def correspondences_2d3d(model: ModelResult, image: int, features: list[ImageFea
 def _point_of(model: ModelResult, features: list[ImageFeatures]) -> dict[int, np.ndarray]:
     """Per image index of the model: (N,) the point index of each keypoint, -1 where no track holds it."""
     point_of = {k: np.full(len(features[k].keypoints), -1, np.int64) for k in model.image_ids}
-    for p, t in enumerate(model.tracks):
-        for k, kp in t:
-            point_of[int(k)][int(kp)] = p
+    if model.tracks:
+        obs = np.concatenate(model.tracks)  # (O, 2) image, keypoint
+        pt = np.repeat(np.arange(len(model.tracks)), [len(t) for t in model.tracks])
+        for k in point_of:
+            sel = obs[:, 0] == k
+            point_of[k][obs[sel, 1]] = pt[sel]
     return point_of
 
 
@@ -105,8 +111,9 @@ def reregister_cameras(
     out = Registration(cam_from_world=dict(model.cam_from_world))
     if not cfg.enabled or len(model.image_ids) < 4 or not model.tracks:
         return out
+    point_of = _point_of(model, features)
     for k in model.image_ids:
-        kp, pt = correspondences_2d3d(model, k, features, matches)
+        kp, pt = _correspondences(point_of, k, matches)
         out.correspondences[k] = int(len(kp))
         if len(kp) < max(4, cfg.min_inliers):
             continue
