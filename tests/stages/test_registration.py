@@ -91,4 +91,17 @@ def test_correspondences_come_from_the_tracks_of_the_other_images():
     # keypoint p of image 0 is point p's projection: each correspondence names the track that holds point p
     for a, b in zip(kp, pt):
         assert int(a) in model.tracks[b][:, 1]
+        assert np.sum(model.tracks[b][:, 0] != 0) >= 2  # seen by at least two other images
     assert len(np.unique(np.stack([kp, pt], 1), axis=0)) == len(kp)  # no pair twice
+
+
+def test_two_cameras_that_vouch_only_for_each_other_are_not_trusted():
+    """A point seen by the tested image and one other gives no correspondence: two wrong cameras that agree with each
+    other (their shared tracks) must not keep each other's poses or set them."""
+    scene, images, features, model = exact_model(n_cams=6, n_points=300)
+    both = [p for p, t in enumerate(model.tracks) if {4, 5} <= set(t[:, 0].tolist()) and len(t) > 2][:20]
+    assert len(both) == 20
+    for p in both:  # these points now seen by cameras 4 and 5 only
+        model.tracks[p] = model.tracks[p][np.isin(model.tracks[p][:, 0], [4, 5])]
+    kp, pt = correspondences_2d3d(model, 5, features, _matches(scene, 6))
+    assert len(pt) > 0 and not set(pt.tolist()) & set(both)

@@ -29,7 +29,7 @@ from prago_cli.types import CameraSpec, ImageFeatures, ModelResult
 class RegistrationConfig:
     enabled: bool = True  # inside --bundle-adjust / --clean-tracks: re-register cameras by PnP on the adjusted points
     max_error_px: float = 4.0  # a 2D-3D correspondence is an inlier of a pose when it reprojects within this
-    min_inliers: int = 30  # a new pose needs at least this many inliers
+    min_inliers: int = 20  # a new pose needs at least this many inliers (a camera with no right match reached 4-7 on the bench)
     min_gain: float = 1.5  # ... and this many times the inliers of the current pose
     max_trials: int = 10000  # RANSAC's cap
 
@@ -48,13 +48,14 @@ class Registration:
 def correspondences_2d3d(model: ModelResult, image: int, features: list[ImageFeatures],
                          matches: dict[tuple[int, int], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """2D-3D correspondences of one image of ``model``: each putative match of ``image`` to a keypoint of another image
-    of the model that a track holds gives (that match's keypoint in ``image``, the track's point).
+    of the model that a track holds gives (that match's keypoint in ``image``, the track's point), where at least two
+    images other than ``image`` observe that point.
 
     Returns (keypoint indices (C,), point indices (C,)), unique pairs, sorted."""
-    return _correspondences(_point_of(model, features), image, matches)
+    return _correspondences(_point_of(model, features), np.array([len(t) for t in model.tracks]), image, matches)
 
 
-def _correspondences(point_of: dict[int, np.ndarray], image: int, matches: dict[tuple[int, int], np.ndarray]):
+def _correspondences(point_of: dict[int, np.ndarray], lengths: np.ndarray, image: int, matches: dict[tuple[int, int], np.ndarray]):
     kp, pt = [], []
     for (a, b), m in matches.items():
         if len(m) == 0 or image not in (a, b):
@@ -69,6 +70,11 @@ def _correspondences(point_of: dict[int, np.ndarray], image: int, matches: dict[
     if not kp:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     pairs = np.unique(np.stack([np.concatenate(kp), np.concatenate(pt)], 1).astype(np.int64), axis=0)
+    # only points that at least two other images see: a point of this image and one other (two wrong cameras that
+    # agree with each other) would vouch for the pose being tested
+    own = point_of[image]
+    others = lengths[pairs[:, 1]] - np.isin(pairs[:, 1], own[own >= 0])
+    pairs = pairs[others >= 2]
     return pairs[:, 0], pairs[:, 1]
 
 
@@ -112,8 +118,9 @@ def reregister_cameras(
     if not cfg.enabled or len(model.image_ids) < 4 or not model.tracks:
         return out
     point_of = _point_of(model, features)
+    lengths = np.array([len(t) for t in model.tracks])
     for k in model.image_ids:
-        kp, pt = _correspondences(point_of, k, matches)
+        kp, pt = _correspondences(point_of, lengths, k, matches)
         out.correspondences[k] = int(len(kp))
         if len(kp) < max(4, cfg.min_inliers):
             continue
