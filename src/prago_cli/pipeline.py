@@ -742,17 +742,17 @@ def _clean_tracks(models: list[ModelResult], images: list[ImageInfo], ev: Eviden
         poses = {k: m.cam_from_world[k] for k in m.image_ids}
         index = {im.name: k for k, im in enumerate(images)}
         moved = [index[r["image"]] for r in a.stats.get("reregistered", [])]
-        if moved:  # a camera placed again by PnP: its adjusted pose, brought into this model's frame
-            poses.update(_into_frame(a.cam_from_world, poses, moved))
+        placed = _into_frame(a.cam_from_world, poses, moved) if moved else {}  # a camera placed again by PnP: its adjusted
+        poses.update(placed)  # pose, brought into this model's frame
         xyz, kept, errors = triangulate_fixed_tracks(a.tracks, ev.cameras, [f.keypoints for f in ev.features], ev.normalised, poses)
         stats = dict(m.stats)
-        if moved:
-            stats["reregistered"] = a.stats["reregistered"]
+        if placed:
+            stats["reregistered"] = [r for r in a.stats["reregistered"] if index[r["image"]] in placed]
         stats.update(num_points3D=int(len(xyz)), clean_tracks=True,
                      clean_tracks_points_behind=int(len(a.tracks) - len(kept)),
                      clean_tracks_adjusted_reprojection_error_px=a.stats.get("ba_mean_reprojection_error_after_px"))  # what BA reaches
         out.append(ModelResult(m.image_ids, poses, xyz, _track_colours(kept, ev.features), errors, kept, m.edges, stats,
-                               {k: c for k, c in m.confidence.items() if k not in moved}))
+                               {k: c for k, c in m.confidence.items() if k not in placed}))
     return out
 
 
