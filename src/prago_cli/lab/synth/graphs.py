@@ -704,8 +704,9 @@ def generate_graphs(
         finally:
             cv2.setNumThreads(cv2_threads)
         return
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    ctx = mp.get_context(method)
+    # spawned, not forked: a child forked after OpenCV's thread pool has run can hang in cv2.setNumThreads (seen in
+    # the test suite, the parent having run SIFT; the same start method as the lab's real graphs and prago detect)
+    ctx = mp.get_context("spawn")
     G = max(1, cfg.graphs_per_scene)
     chunk = G * max(1, min(4, num // (workers * 8 * G)))  # whole scenes per task: each worker lays a scene out once
     with ctx.Pool(processes=workers, initializer=_init_worker) as pool:
