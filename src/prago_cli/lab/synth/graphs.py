@@ -704,8 +704,9 @@ def generate_graphs(
         finally:
             cv2.setNumThreads(cv2_threads)
         return
-    # spawned, not forked: a child forked after OpenCV's thread pool has run can hang in cv2.setNumThreads (seen in
-    # the test suite, the parent having run SIFT; the same start method as the lab's real graphs and prago detect)
+    # spawned, not forked: a forked worker inherits the parent's Python signal handlers (the CLI's SIGTERM handler,
+    # once a command ran in this process), so the pool's SIGTERM at its end raised in the worker instead of ending
+    # it, and the test suite hung there; the same start method as the lab's real graphs and prago detect
     ctx = mp.get_context("spawn")
     G = max(1, cfg.graphs_per_scene)
     chunk = G * max(1, min(4, num // (workers * 8 * G)))  # whole scenes per task: each worker lays a scene out once
