@@ -32,8 +32,11 @@ class BundleAdjustConfig:
     rounds: int = 2  # solves per pass: robust (Cauchy) first, then plain; observations filtered after each
     retriangulation_rounds: int = 1  # re-triangulate all pairs with the adjusted poses, then BA again
     max_reproj_error_px: float = 4.0  # observations above this are removed between rounds
-    max_iterations: int = 100
-    function_tolerance: float = 0.0  # Ceres': stop when the cost changes by less than this share (0: never on that ground, COLMAP's)
+    # Ceres stops at max_iterations or where a step changes the cost by less than function_tolerance of it. COLMAP's
+    # tolerance is 0: on the example 100 iterations crept on with no visible change, while narrow-view graphs (dino)
+    # had not converged at 100 (docs/benchmarks.md, "Cameras placed again by PnP inside the bundle adjustment")
+    max_iterations: int = 500
+    function_tolerance: float = 1e-8
     # without ``enabled``: run the adjustment only to choose the written tracks, and write prago's own poses with
     # them (``prago run --clean-tracks``), so that ``colmap bundle_adjuster`` from the initialisation reaches what
     # ``--bundle-adjust`` reaches (a squared loss on tracks a robust first round has not screened ends elsewhere)
