@@ -738,9 +738,9 @@ def _clean_tracks(models: list[ModelResult], images: list[ImageInfo], ev: Eviden
 
     adjusted, _ = _bundle_adjust(models, images, ev, cfg)
     out = []
+    index = {im.name: k for k, im in enumerate(images)}
     for m, a in zip(models, adjusted):
         poses = {k: m.cam_from_world[k] for k in m.image_ids}
-        index = {im.name: k for k, im in enumerate(images)}
         moved = [index[r["image"]] for r in a.stats.get("reregistered", [])]
         placed = _into_frame(a.cam_from_world, poses, moved) if moved else {}  # a camera placed again by PnP: its adjusted
         poses.update(placed)  # pose, brought into this model's frame

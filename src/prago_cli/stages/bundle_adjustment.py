@@ -43,6 +43,17 @@ class BundleAdjustConfig:
     clean_tracks: bool = False
 
 
+def reprojection_errors(cam_from_world, camera, xyz: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(n,) pixel distance between ``xy`` (n, 2) and the projections of ``xyz`` (n, 3) by a pose (:class:`Rigid3`) and a
+    ``pycolmap.Camera``; ``inf`` for a point behind the camera."""
+    err = np.full(len(xyz), np.inf)
+    xc = xyz @ cam_from_world.R.T + cam_from_world.t
+    front = xc[:, 2] > 1e-9
+    if front.any():
+        err[front] = np.linalg.norm(np.asarray(camera.img_from_cam(xc[front])) - xy[front], axis=1)
+    return err
+
+
 def filter_observations(
     model: ModelResult, cameras: list[CameraSpec], features: list[ImageFeatures], max_error_px: float
 ) -> tuple[ModelResult, int]:
@@ -56,12 +67,8 @@ def filter_observations(
     err = np.full(len(obs), np.inf)
     for k in np.unique(obs[:, 0]):
         sel = np.flatnonzero(obs[:, 0] == k)
-        pose = model.cam_from_world[int(k)]
-        xc = model.points_xyz[pt[sel]] @ pose.R.T + pose.t
-        front = xc[:, 2] > 1e-9
-        if front.any():
-            uv = np.asarray(cameras[int(k)].to_pycolmap().img_from_cam(xc[front]))
-            err[sel[front]] = np.linalg.norm(uv - features[int(k)].keypoints[obs[sel[front], 1]], axis=1)
+        err[sel] = reprojection_errors(model.cam_from_world[int(k)], cameras[int(k)].to_pycolmap(), model.points_xyz[pt[sel]],
+                                       features[int(k)].keypoints[obs[sel, 1]])
     good = err <= max_error_px
     keep_pt = np.bincount(pt[good], minlength=len(model.tracks)) >= 2
     bounds = np.r_[0, np.cumsum(lengths)]

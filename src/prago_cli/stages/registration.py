@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from prago_cli.geometry.rigid import Rigid3
+from prago_cli.io.conventions import rigid_from_pycolmap
+from prago_cli.stages.bundle_adjustment import reprojection_errors
 from prago_cli.types import CameraSpec, ImageFeatures, ModelResult
 
 
@@ -91,12 +93,7 @@ def _point_of(model: ModelResult, features: list[ImageFeatures]) -> dict[int, np
 
 
 def _inliers(pose: Rigid3, camera, xy: np.ndarray, xyz: np.ndarray, max_error_px: float) -> int:
-    xc = xyz @ pose.R.T + pose.t
-    front = xc[:, 2] > 1e-9
-    if not front.any():
-        return 0
-    uv = np.asarray(camera.img_from_cam(xc[front]))
-    return int(np.sum(np.linalg.norm(uv - xy[front], axis=1) <= max_error_px))
+    return int(np.sum(reprojection_errors(pose, camera, xyz, xy) <= max_error_px))
 
 
 def reregister_cameras(
@@ -139,8 +136,7 @@ def reregister_cameras(
         found = pycolmap.estimate_and_refine_absolute_pose(xy, xyz, camera, opts)
         if found is None:
             continue
-        pose = found["cam_from_world"]
-        new = Rigid3(np.asarray(pose.rotation.matrix(), np.float64), np.asarray(pose.translation, np.float64))
+        new = rigid_from_pycolmap(found["cam_from_world"])
         after = _inliers(new, camera, xy, xyz, cfg.max_error_px)
         out.inliers_after[k] = after
         if after >= cfg.min_inliers and after >= cfg.min_gain * before:
