@@ -26,6 +26,7 @@ from prago_cli.stages.bundle_adjustment import BundleAdjustConfig
 from prago_cli.stages.registration import RegistrationConfig
 from prago_cli.stages.features import FeaturesConfig, MatchingConfig
 from prago_cli.stages.pairs import PairsConfig
+from prago_cli.stages.planar import PlanarConfig
 from prago_cli.stages.rotation_averaging import RotationAveragingConfig
 from prago_cli.stages.translation_averaging import BataConfig, PointPositioningConfig
 from prago_cli.stages.triangulation import TriangulationConfig
@@ -50,6 +51,7 @@ class RunConfig:
     pairs: PairsConfig = field(default_factory=PairsConfig)
     box_association: BoxAssociationConfig = field(default_factory=BoxAssociationConfig)
     two_view: TwoViewConfig = field(default_factory=TwoViewConfig)
+    planar: PlanarConfig = field(default_factory=PlanarConfig)
     view_graph: ViewGraphConfig = field(default_factory=ViewGraphConfig)
     rotation: RotationAveragingConfig = field(default_factory=RotationAveragingConfig)
     translation: BataConfig = field(default_factory=BataConfig)

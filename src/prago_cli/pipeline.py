@@ -34,6 +34,7 @@ from prago_cli.stages.features import extract_features, match_all_pairs, match_u
 from prago_cli.stages.confidence import (CONFIDENCE_WARN_BELOW, SUPPORT_COLUMNS, ConfidenceInputs, ConfidenceParams, confidence_inputs, load_params,
                                         predict)
 from prago_cli.stages.pairs import select_pairs
+from prago_cli.stages.planar import resolve_planar_pairs
 from prago_cli.stages.rotation_averaging import average_rotations, matches_explained_score
 from prago_cli.stages.translation_averaging import position_cameras, weakly_constrained
 from prago_cli.stages.triangulation import build_tracks, triangulate_tracks, verify_matches_with_poses
@@ -323,7 +324,7 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
     with timer.stage("inputs"):
         images, boxes_by_index, cameras, warnings = _read_inputs(images_dir, boxes_path, cfg)
     boxes, active, left_out = _images_with_boxes(images, boxes_by_index, boxes_path)
-    ev, affine_pass, pairs_report = _two_view_evidence(images, cameras, boxes, active, cfg, timer, progress)
+    ev, affine_pass, pairs_report, planar_report = _two_view_evidence(images, cameras, boxes, active, cfg, timer, progress)
     edge_report = None
     if edge_weights.get() is not None:
         with timer.stage("edge_reliability"):
@@ -339,6 +340,9 @@ def _run(images_dir: Path, boxes_path: Path, cfg: RunConfig, progress: Progress 
         left_out.update({images[k].name: reason for k, reason in graph.left_out.items()})
     counts = _counts(images, active, ev.features, ev.matches, ev.pairs, graph)
     counts["pair_selection"] = pairs_report
+    counts["planar"] = {"planar_pairs": planar_report["planar_pairs"],
+                        "changed": [{"image1": images[c["pair"][0]].name, "image2": images[c["pair"][1]].name,
+                                     **{k: v for k, v in c.items() if k != "pair"}} for c in planar_report["changed"]]}
     counts["edge_reliability"] = edge_report  # None: the network did not run (off, or no weights)
     if affine_pass is not None:
         counts["affine_pass"] = affine_pass
@@ -506,9 +510,10 @@ def _images_with_boxes(images: list[ImageInfo], boxes_by_index: dict[int, ImageB
     return boxes, active, left_out
 
 
-def _two_view_evidence(images, cameras, boxes, active, cfg: RunConfig, timer: _Timer, progress) -> tuple[Evidence, dict | None, dict]:
+def _two_view_evidence(images, cameras, boxes, active, cfg: RunConfig, timer: _Timer, progress) -> tuple[Evidence, dict | None, dict, dict]:
     """Features, the pairs to match (:func:`~prago_cli.stages.pairs.select_pairs`), their matches, two-view geometry,
-    ``auto``'s affine pass and the normalised keypoints; with the affine pass's and the pair selection's reports."""
+    ``auto``'s affine pass, the normalised keypoints and the planar pairs' poses (:mod:`~prago_cli.stages.planar`); with
+    the affine pass's, the pair selection's and the planar stage's reports."""
     with timer.stage("features"):
         feats_active = extract_features([images[k] for k in active], cfg.features, progress=progress)
     features = [_EMPTY_FEATURES] * len(images)
@@ -527,7 +532,9 @@ def _two_view_evidence(images, cameras, boxes, active, cfg: RunConfig, timer: _T
         features, matches, pairs, affine_pass = _affine_pass(images, cameras, boxes, features, matches, pairs, active, cfg, timer, progress)
     on = set(active)
     normalised = [normalise_keypoints(cameras[k], features[k].keypoints) if k in on else np.zeros((0, 2)) for k in range(len(images))]
-    return Evidence(cameras=cameras, boxes=boxes, features=features, matches=matches, pairs=pairs, normalised=normalised), affine_pass, pairs_report
+    with timer.stage("planar"):
+        pairs, planar = resolve_planar_pairs(pairs, normalised, cameras, cfg.planar, cfg.two_view, cfg.seed)
+    return Evidence(cameras=cameras, boxes=boxes, features=features, matches=matches, pairs=pairs, normalised=normalised), affine_pass, pairs_report, planar
 
 
 _EMPTY_FEATURES = ImageFeatures(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.uint8))

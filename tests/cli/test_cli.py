@@ -57,6 +57,9 @@ def test_run_writes_a_complete_model(example_run):
     assert on_disk["num_registered"] == 8
     assert set(on_disk["timings_s"]) >= {"features", "matching", "two_view", "rotation_averaging", "translation_averaging", "triangulation", "total"}
     assert on_disk["config"]["cameras"]["camera_model"] == "PINHOLE"
+    # the planar stage ran (the example's desk pairs see more than one plane: none is planar, none changed)
+    assert "planar" in on_disk["timings_s"] and on_disk["stats"]["planar"] == {"planar_pairs": 0, "changed": []}
+    assert on_disk["config"]["planar"]["enabled"] is True
     # peak memory: the process's after each timed stage (never decreasing: a peak so far), and the networks'
     # worker's when they ran in one (None when they loaded in this process)
     mem = on_disk["stats"]["peak_rss_mb"]
@@ -442,3 +445,20 @@ def test_pairs_option_file_retrieval_and_errors(tmp_path):
         assert str(pairs_file) in line and what in line and not bad.exists()
     res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", tmp_path / "x", *INTRINSICS, "--pairs", tmp_path / "missing.txt"])
     assert res.exit_code == EXIT_INPUT and "pairs file not found" in _one_line_error(res)
+
+
+def test_run_in_process_gives_back_the_callers_sigterm_handler(tmp_path):
+    """``prago run`` through click in the caller's own process (a test, a script) installs its SIGTERM handler for
+    the command only: the caller's handler is back afterwards, on success and on failure (a forked worker of the
+    caller would otherwise inherit a handler that raises where the pool expects it to end)."""
+    import signal
+
+    def mine(signum, frame):  # the caller's own handler
+        pass
+
+    before = signal.signal(signal.SIGTERM, mine)
+    try:
+        res = CliRunner().invoke(main, ["run", str(tmp_path / "missing"), str(EXAMPLE / "boxes.json"), "-o", str(tmp_path / "out")])
+        assert res.exit_code != 0 and signal.getsignal(signal.SIGTERM) is mine
+    finally:
+        signal.signal(signal.SIGTERM, before)

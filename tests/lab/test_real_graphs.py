@@ -136,6 +136,21 @@ def test_test_scenes_split_and_train_refuses_an_empty_split(built):
     assert bad.exit_code == 2 and "not among the scenes" in bad.stderr and not (tmp / "x.json").exists()
 
 
+def test_set_reaches_the_run_config_and_a_bad_field_fails_first(built):
+    """``--set`` changes the run's configuration as ``prago run --set`` does: the planar stage off gives the same
+    graphs on the example (none of its pairs is planar); an unknown field is an error before any work."""
+    tmp, _ = built
+    _graphs(tmp, tmp / "p.json", "--workers", "1", "--set", "planar.enabled=false")
+    a, p = (json.loads((tmp / f).read_text()) for f in ("a.json", "p.json"))
+    assert p["prago"]["config"]["overrides"][-1] == "planar.enabled=false" and p["prago"]["run_config"]["planar"]["enabled"] is False
+    assert a["prago"]["run_config"]["planar"]["enabled"] is True
+    for d in (a, p):
+        del d["prago"]["config"], d["prago"]["run_config"]
+    assert a == p
+    bad = CliRunner().invoke(main, ["graphs", str(EXAMPLE), "-o", str(tmp / "y.json"), "--cache", str(tmp / "cache"), "--set", "planar.nosuch=1", "-q"])
+    assert bad.exit_code != 0 and "nosuch" in bad.stderr and not (tmp / "y.json").exists()
+
+
 def test_several_sizes_in_one_file(built):
     tmp, _ = built
     report = _graphs(tmp, tmp / "m.json", "--workers", "1", "--size", "5")  # with _graphs' --size 6: sizes 6 and 5

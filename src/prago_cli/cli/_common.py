@@ -76,9 +76,11 @@ class Terminated(BaseException):
     """SIGTERM, raised in the main thread like ``KeyboardInterrupt`` for SIGINT (see :func:`handle_signals`)."""
 
 
-def handle_signals() -> None:
+def handle_signals():
     """SIGTERM ends the command as Ctrl-C does: unwinding (temporary output removed, the networks' worker
-    stopped) to one line and exit code 143 (:func:`interrupted`).
+    stopped) to one line and exit code 143 (:func:`interrupted`). Returns the handler it replaced, for
+    :func:`restore_signals` when the command ends (a caller that runs the command in its own process, a test or
+    a script through click, gets its own handler back).
 
     Call it again once pycolmap is imported: its glog installs a C-level SIGTERM handler at import that prints
     a stack trace and kills the process (measured: exit -15 and 40 lines of trace)."""
@@ -87,7 +89,15 @@ def handle_signals() -> None:
     def _terminate(signum, frame):
         raise Terminated()
 
-    signal.signal(signal.SIGTERM, _terminate)
+    return signal.signal(signal.SIGTERM, _terminate)
+
+
+def restore_signals(previous) -> None:
+    """Put back the SIGTERM handler that :func:`handle_signals` replaced (the default where it was not set from
+    Python)."""
+    import signal
+
+    signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
 def interrupted(err: BaseException) -> NoReturn:

@@ -18,7 +18,7 @@ from typing import Any
 import click
 
 from prago_cli import __version__
-from prago_cli.cli._common import (CONTEXT_SETTINGS, ProgressUI, Terminated, console, defer_signals, echo_stdout, fail, handle_signals,
+from prago_cli.cli._common import (CONTEXT_SETTINGS, ProgressUI, Terminated, console, defer_signals, echo_stdout, fail, handle_signals, restore_signals,
                                    interrupted, release_signals, require_plotting, silence_colmap, single_thread_blas)
 
 ALL_TRUSTED_FROM = 0.99  # the run summary names no least-trusted images when every confidence is at least this
@@ -88,8 +88,15 @@ def main() -> None:
 def run_cmd(images: Path, boxes: Path, output: Path, database, output_format, config_path, overrides, overwrite, as_json, plot, verbose, quiet,
             **options) -> None:
     """Reconstruct IMAGES (a folder) with the objectness boxes in BOXES (prago-boxes/1 or COCO JSON)."""
+    previous = handle_signals()
+    try:
+        _run_cmd(images, boxes, output, database, output_format, config_path, overrides, overwrite, as_json, plot, verbose, quiet, options)
+    finally:
+        restore_signals(previous)  # a caller running the command in its own process gets its handler back
+
+
+def _run_cmd(images, boxes, output, database, output_format, config_path, overrides, overwrite, as_json, plot, verbose, quiet, options) -> None:
     loader = None
-    handle_signals()
     try:
         stale = _check_outputs(output, database, plot, overwrite)
         if config_path is None and not overrides and (options["refine"] is True or options["rotation_averaging"] == "prago"):
@@ -244,6 +251,9 @@ def _render_run(console, result, summary: dict, output: Path, verbose: int) -> N
     if affine.get("pairs"):
         console.print(f"affine-simulated SIFT on the {affine['pairs']} pairs between the parts SIFT left apart "
                       f"({affine['images']} images): {affine['pairs_improved']} better estimates")
+    for c in (s.get("planar") or {}).get("changed", []):
+        console.print(f"planar pair {escape(c['image1'])} - {escape(c['image2'])}: the homography's other pose, which "
+                      f"third images vouch for ({c['rotation_change_deg']:.1f} deg away)", soft_wrap=True)
     for m in result.models:
         for r in m.stats.get("reregistered", []):
             console.print(f"placed again by PnP in the adjustment: {escape(r['image'])} ({r['inliers_before']} -> {r['inliers_after']} "

@@ -88,9 +88,13 @@ def bench_cmd(graphs: Path, split: str, limit, weights_dir, plot, workers, oracl
 @click.option("--seed", type=click.IntRange(0), default=0, show_default=True)
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes (the file does not depend on it).")
 @click.option("--no-run", is_flag=True, help="Graphs only: not the run's poses, errors and confidence inputs (much faster).")
+@click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=VALUE",
+              help="Set a field of the run's configuration (repeatable), as prago run --set does; after the lab's own "
+                   "(networks.refine=off, rotation.method=irls).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("-q", "--quiet", is_flag=True)
-def graphs_cmd(scenes, output, boxes_dir, subsets, sizes, num_graphs, scene_counts, max_view_angle, test_scenes, cache_dir, seed, workers, no_run, overwrite, quiet) -> None:
+def graphs_cmd(scenes, output, boxes_dir, subsets, sizes, num_graphs, scene_counts, max_view_angle, test_scenes, cache_dir, seed, workers, no_run,
+               overrides, overwrite, quiet) -> None:
     """Real view graphs from SCENES (folders with images/, gt/ and boxes), built by prago run's own stages."""
     try:
         from prago_cli.lab.real_graphs import GraphsConfig, SceneSpec, build_graphs
@@ -109,7 +113,9 @@ def graphs_cmd(scenes, output, boxes_dir, subsets, sizes, num_graphs, scene_coun
         unknown = (test | set(counts)) - {Path(s).name for s in scenes}
         if unknown:
             raise click.BadParameter(f"not among the scenes: {', '.join(sorted(unknown))}", param_hint="--test-scenes / --scene-graphs")
-        cfg = GraphsConfig(sizes=tuple(dict.fromkeys(sizes)), num_graphs=num_graphs, max_view_angle_deg=max_view_angle, seed=seed, run=not no_run)
+        cfg = GraphsConfig(sizes=tuple(dict.fromkeys(sizes)), num_graphs=num_graphs, max_view_angle_deg=max_view_angle, seed=seed, run=not no_run,
+                           overrides=GraphsConfig().overrides + tuple(overrides))
+        cfg.run_config()  # an unknown field or a bad value fails here, before any work
         log = (lambda *a: None) if quiet else (lambda stage, done, total: _console().print(f"{stage}: {done}/{total}", markup=False)
                                                 if done == total or done % 100 == 0 else None)
         report = build_graphs(specs, output, cfg, cache_dir, overwrite=overwrite, progress=log, workers=workers)

@@ -333,7 +333,18 @@ class EvidenceCache:
 
     def evidence_and_affine(self, subset: tuple[int, ...], affine: bool = True) -> tuple[Evidence, dict | None]:
         """:meth:`evidence` and what the affine pass did there (``prago_run.json``'s ``stats.affine_pass``; None
-        when it does not run)."""
+        when it does not run). With ``affine`` (the evidence ``prago run`` poses from), the planar pairs then take
+        the pose their third images vouch for (:func:`~prago_cli.stages.planar.resolve_planar_pairs`, seeded by the
+        subset's local indices, as ``prago run`` on the subset's folder seeds it)."""
+        from prago_cli.stages.planar import resolve_planar_pairs
+
+        ev, report = self._after_affine_pass(subset, affine)
+        if affine:
+            pairs, _ = resolve_planar_pairs(ev.pairs, ev.normalised, ev.cameras, self.cfg.planar, self.cfg.two_view, self.cfg.seed)
+            ev = dataclasses.replace(ev, pairs=pairs)
+        return ev, report
+
+    def _after_affine_pass(self, subset: tuple[int, ...], affine: bool) -> tuple[Evidence, dict | None]:
         from prago_cli.pipeline import affine_pass_pairs, keep_better_pairs
         from prago_cli.stages.two_view import normalise_keypoints
 

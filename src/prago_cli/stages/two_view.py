@@ -194,9 +194,12 @@ def triangulation_angles_deg(cam2_from_cam1: Rigid3, x1: np.ndarray, x2: np.ndar
 
 
 def pair_seed(base: int, i: int, j: int, purpose: str = "five_point") -> int:
-    """Deterministic per-pair random state, one stream per purpose: ``five_point`` (USAC's generator) and
-    ``direction`` (:func:`translation_given_rotation`'s samples). The two formulas are the ones every
-    recorded output was made with; they live here so that no caller invents a third."""
+    """Deterministic per-pair random state, one stream per purpose: ``five_point`` (USAC's generator),
+    ``direction`` (:func:`translation_given_rotation`'s samples) and ``homography`` (the plane test of
+    :mod:`prago_cli.stages.planar`). The formulas are the ones every recorded output was made with; they live
+    here so that no caller invents another."""
+    if purpose == "homography":
+        return (int(base) * 1_000_033 + i * 7927 + j * 104_723 + 54_321) & 0x7FFFFFFF
     if purpose == "direction":
         return int(base) + i * 131 + j
     return (int(base) * 1_000_003 + i * 7919 + j * 104_729 + 12345) & 0x7FFFFFFF
