@@ -160,6 +160,16 @@ def test_cli_json_has_every_pipeline_and_the_edge_statistics(tmp_path):
     assert set(out["oracle_box_estimates_on_edges_over_30_deg"]) == {"num_edges", "with_estimate_pct", "median_error_deg", "under_10_deg_pct_of_edges"}
 
 
+def test_spawned_workers_give_what_one_process_gives(tmp_path):
+    """--workers 2 spawns its workers, which load the networks again from their saved bytes: the same numbers."""
+    path = tmp_path / "graphs.json"
+    write_posernet_json(path, {"test": list(generate_graphs(3, seed=3, split="test", cfg=SynthConfig(), workers=1))})
+    one = CliRunner().invoke(bench_cmd, [str(path), "--json", "--workers", "1"])
+    two = CliRunner().invoke(bench_cmd, [str(path), "--json", "--workers", "2"])
+    assert one.exit_code == 0 and two.exit_code == 0, one.output + two.output
+    assert json.loads(one.output) == json.loads(two.output)
+
+
 def test_cli_table_names_every_pipeline_in_full(tmp_path):
     path = tmp_path / "graphs.json"
     write_posernet_json(path, {"test": list(generate_graphs(2, seed=4, split="test", cfg=SynthConfig(), workers=1))})

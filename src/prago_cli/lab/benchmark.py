@@ -187,12 +187,44 @@ def box_evidence(box_edges: list[list[float]]) -> dict:
     }
 
 
-def _worker_init() -> None:
+def _pack_nets(nets: dict) -> dict:
+    """``nets`` for a spawned worker: TorchScript modules as the bytes of ``torch.jit.save`` (they do not pickle),
+    everything else (the manifest, plain modules, ``None``) as it is."""
+    import io
+
+    import torch
+
+    packed = {}
+    for name, value in nets.items():
+        if isinstance(value, torch.jit.ScriptModule):
+            buf = io.BytesIO()
+            torch.jit.save(value, buf)
+            packed[name] = ("torchscript", buf.getvalue())
+        else:
+            packed[name] = ("object", value)
+    return packed
+
+
+def _worker_init(packed: dict | None = None) -> None:
+    """A spawned worker: one torch thread, pycolmap quiet, and the parent's networks loaded again from ``packed``
+    (:func:`_pack_nets`). Spawned, not forked: a fork of a process whose torch has started its thread pool can
+    hang in the child, and it inherits the parent's signal handlers."""
+    import io
+
     import pycolmap
     import torch
 
     torch.set_num_threads(1)
     pycolmap.logging.minloglevel = 2
+    if packed is not None:
+        _WORKER_NETS.clear()
+        for name, (kind, value) in packed.items():
+            if kind == "torchscript":
+                module = torch.jit.load(io.BytesIO(value), map_location="cpu")
+                module.eval()
+                _WORKER_NETS[name] = module
+            else:
+                _WORKER_NETS[name] = value
 
 
 def transfer_matrix(raw: list[float], refined: list[float]) -> dict:
@@ -223,7 +255,7 @@ def _graphs(path: Path, split: str, limit: int | None):
 def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = None, progress: Callable[[int, int], None] | None = None,
               workers: int = 1, oracles: bool = False) -> dict:
     """All pipelines on the graphs of ``split`` (the first ``limit``); ``workers`` processes share the work
-    (forked, each with the same modules; results are gathered in graph order, so they do not depend on it).
+    (spawned, each loading the same modules; results are gathered in graph order, so they do not depend on it).
     ``oracles`` adds the ground-truth bounds :data:`ORACLE_PIPELINES`."""
     per_pipeline: dict[str, list[dict]] = {}
     edges: dict[str, list[float]] = {}
@@ -233,9 +265,8 @@ def run_bench(path: Path, nets: dict, split: str = "test", limit: int | None = N
     if workers > 1:
         import multiprocessing as mp
 
-        _WORKER_NETS.clear()
-        _WORKER_NETS.update(nets, _iterations=iterations, _oracles=oracles)
-        pool = mp.get_context("fork").Pool(workers, initializer=_worker_init)
+        packed = _pack_nets({**nets, "_iterations": iterations, "_oracles": oracles})
+        pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(packed,))
         results = pool.imap(_bench_worker, _graphs(path, split, limit), chunksize=4)
     else:
         pool = None
