@@ -26,7 +26,7 @@ its start.
 
 ``--from-ground-truth``: for every graph of the sets that the first form has run, prago init's tracks are
 re-triangulated (DLT) with the ground-truth poses and bundle-adjusted from there (pycolmap, Cauchy loss, intrinsics
-fixed, as ``--bundle-adjust``'s first round): where the observations' own optimum lies against the ground truth.
+fixed, as ``--bundle-adjust``'s first round, run to convergence): where the observations' own optimum lies against the ground truth.
 
 Sets: ``tum`` / ``fountain``: the 20 seeded 8-image subsets of ``../shared/data/<set>/subsets.json``;
 ``fountain_sizes``: fountain's first 5, 8 and all 11 images; a ``real_train`` scene name: ``--per-scene`` graphs
@@ -231,6 +231,9 @@ def ba_from_ground_truth(set_name: str, args) -> list[tuple[str, float, float]]:
         opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
         opts.ceres.loss_function_scale = 1.0
         opts.ceres.solver_options.num_threads = 1
+        # to convergence, as --bundle-adjust since 2026-12-25: at 100 iterations every graph stopped early, near its start
+        opts.ceres.solver_options.max_num_iterations = 500
+        opts.ceres.solver_options.function_tolerance = 1e-8
         pycolmap.bundle_adjustment(rec, opts)
         dst = work / "ba_from_gt" / "0"
         shutil.rmtree(dst.parent, ignore_errors=True)

@@ -58,3 +58,50 @@ def test_guessed_intrinsics_are_refined():
     assert all(abs(c.params[0] - true_f) < abs(guessed[0].params[0] - true_f) for c in cameras)
     kept, _ = bundle_adjust_model(model, images, guessed, features, BundleAdjustConfig(enabled=True, refine_intrinsics="no"))
     assert all(abs(c.params[0] - true_f * 1.05) < 1e-9 for c in _)
+
+
+def _with_biased_observations(seed=4, share=0.3, offset_px=2.5):
+    """An exact model whose keypoints carry 0.2 px noise, and ``share`` of image 0's observations shifted by
+    ``offset_px`` in one direction: under the 4 px filter, so only the loss or a tighter filter can discount them."""
+    scene, images, features, model = exact_model(seed=seed, n_cams=6, n_points=300, noise_px=0.2)
+    rng = np.random.default_rng(seed)
+    on_0 = np.array([int(t[t[:, 0] == 0][0, 1]) for t in model.tracks if (t[:, 0] == 0).any()])
+    biased = rng.choice(on_0, int(share * len(on_0)), replace=False)
+    features[0].keypoints[biased] += np.array([offset_px, 0.0])
+    return scene, images, features, model, biased
+
+
+def _rotation_error(out, scene):
+    R_gt = np.array([p.R for p in scene.cam_from_world])
+    return float(np.mean(align_rotations(np.array([out.cam_from_world[k].R for k in sorted(out.cam_from_world)]), R_gt)))
+
+
+def test_a_tighter_filter_before_the_last_round_drops_the_observations_between_the_two_thresholds():
+    scene, images, features, model, biased = _with_biased_observations(offset_px=3.0)  # between 1.5 and 4 px
+    loose, _ = bundle_adjust_model(model, images, scene.cameras, features, BundleAdjustConfig(enabled=True, final_max_reproj_error_px=4.0))
+    tight, _ = bundle_adjust_model(model, images, scene.cameras, features, BundleAdjustConfig(enabled=True))  # 1.5 px
+    assert BundleAdjustConfig().final_max_reproj_error_px == 1.5
+
+    def kept_on_0(m):
+        return {int(o[1]) for t in m.tracks for o in t if o[0] == 0}
+    assert len(kept_on_0(loose) & set(biased.tolist())) > 0.9 * len(biased)  # 2.5 px passes the 4 px filter
+    assert len(kept_on_0(tight) & set(biased.tolist())) < 0.1 * len(biased)
+    assert tight.stats["ba_observations_removed"] > loose.stats["ba_observations_removed"]
+    assert _rotation_error(tight, scene) < _rotation_error(loose, scene)
+
+
+def test_a_cauchy_last_round_discounts_what_the_squared_loss_follows():
+    scene, images, features, model, _ = _with_biased_observations()
+    loose = dict(enabled=True, final_max_reproj_error_px=4.0)  # the biased observations reach the last round
+    squared, _ = bundle_adjust_model(model, images, scene.cameras, features, BundleAdjustConfig(**loose))
+    cauchy, _ = bundle_adjust_model(model, images, scene.cameras, features, BundleAdjustConfig(**loose, final_loss="cauchy"))
+    assert _rotation_error(cauchy, scene) < 0.8 * _rotation_error(squared, scene)
+
+
+def test_the_last_rounds_settings_are_checked():
+    import pytest
+
+    with pytest.raises(ValueError):
+        BundleAdjustConfig(final_max_reproj_error_px=0.0)
+    with pytest.raises(ValueError):
+        BundleAdjustConfig(max_reproj_error_px=-1.0)

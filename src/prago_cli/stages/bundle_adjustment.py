@@ -1,8 +1,8 @@
 """Optional final stage (``prago run --bundle-adjust``): pycolmap's bundle adjustment on each model.
 
 Round 1 uses a robust (Cauchy, 1 px) loss so that wrong observations do not drag the poses; after
-each round the observations that reproject worse than ``max_reproj_error_px`` are removed, and
-round 2 refines with a plain squared loss. Intrinsics are refined only where prago had to guess them
+it the observations that reproject worse than ``final_max_reproj_error_px`` (1.5 px) are removed, and
+round 2 refines with a plain squared loss, after which those worse than ``max_reproj_error_px`` (4 px) go. Intrinsics are refined only where prago had to guess them
 (``refine_intrinsics="auto"``): user-given or EXIF intrinsics stay fixed, as ``colmap mapper`` users
 fixing known cameras expect.
 
@@ -25,6 +25,11 @@ class IntrinsicsRefinement(StrChoice):
     NO = "no"
 
 
+class LossChoice(StrChoice):
+    SQUARED = "squared"
+    CAUCHY = "cauchy"  # scale 1 px
+
+
 @dataclass(frozen=True)
 class BundleAdjustConfig:
     enabled: bool = False  # run pycolmap's bundle adjustment on each model (prago run --bundle-adjust)
@@ -32,6 +37,13 @@ class BundleAdjustConfig:
     rounds: int = 2  # solves per pass: robust (Cauchy) first, then plain; observations filtered after each
     retriangulation_rounds: int = 1  # re-triangulate all pairs with the adjusted poses, then BA again
     max_reproj_error_px: float = 4.0  # observations above this are removed between rounds
+    # the last of several rounds: its loss, and the filter before it (the other filters stay at max_reproj_error_px).
+    # 1.5 px: the squared loss otherwise follows the residuals between 1 and 4 px that the Cauchy round discounted;
+    # on the 8 real_train scenes it took --bundle-adjust's median rotation error down by 7-35 % (templeRing 0.162 ->
+    # 0.145 deg, dino 0.230 -> 0.149), and TUM's up by 5 % (docs/benchmarks.md, "A tighter filter before the
+    # adjustment's last round"); 4.0 gives the adjustment of before 2026-12-25's thirteenth session
+    final_loss: LossChoice = LossChoice.SQUARED  # squared | cauchy (whose optimum colmap bundle_adjuster cannot reach)
+    final_max_reproj_error_px: float = 1.5
     # Ceres stops at max_iterations or where a step changes the cost by less than function_tolerance of it. COLMAP's
     # tolerance is 0: on the example 100 iterations crept on with no visible change, while narrow-view graphs (dino)
     # had not converged at 100 (docs/benchmarks.md, "Cameras placed again by PnP inside the bundle adjustment")
@@ -41,6 +53,10 @@ class BundleAdjustConfig:
     # them (``prago run --clean-tracks``), so that ``colmap bundle_adjuster`` from the initialisation reaches what
     # ``--bundle-adjust`` reaches (a squared loss on tracks a robust first round has not screened ends elsewhere)
     clean_tracks: bool = False
+
+    def __post_init__(self) -> None:
+        if self.max_reproj_error_px <= 0 or self.final_max_reproj_error_px <= 0:
+            raise ValueError("need max_reproj_error_px > 0 and final_max_reproj_error_px > 0")
 
 
 def reprojection_errors(cam_from_world, camera, xyz: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -125,16 +141,21 @@ def bundle_adjust_model(
     before = float(model.points_error.mean()) if len(model.points_error) else 0.0
     removed = 0
     out = model
-    for r in range(max(1, cfg.rounds)):
+    rounds = max(1, cfg.rounds)
+    for r in range(rounds):
         rec = model_to_reconstruction(out, images, cameras, features)
         ba_config = pycolmap.BundleAdjustmentConfig()
         for image_id in rec.reg_image_ids():
             ba_config.add_image(image_id)
         ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)  # 7-dof gauge, as colmap's BA
-        adjuster = pycolmap.create_default_bundle_adjuster(_options(cfg, refine, robust=(r == 0 and cfg.rounds > 1)), ba_config, rec)
+        last = r == rounds - 1
+        robust = cfg.final_loss == "cauchy" if last else r == 0
+        adjuster = pycolmap.create_default_bundle_adjuster(_options(cfg, refine, robust=robust), ba_config, rec)
         adjuster.solve()
         cameras = update_camera_specs(rec, cameras)
-        out, n_removed = filter_observations(reconstruction_to_model(rec, out), cameras, features, cfg.max_reproj_error_px)
+        # before the last round, its own filter (final_max_reproj_error_px); after it, the usual one
+        threshold = cfg.final_max_reproj_error_px if r == rounds - 2 else cfg.max_reproj_error_px
+        out, n_removed = filter_observations(reconstruction_to_model(rec, out), cameras, features, threshold)
         removed += n_removed
     out.stats.update(
         ba_mean_reprojection_error_before_px=before,
