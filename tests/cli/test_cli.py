@@ -457,8 +457,40 @@ def test_run_in_process_gives_back_the_callers_sigterm_handler(tmp_path):
         pass
 
     before = signal.signal(signal.SIGTERM, mine)
+    before_int = signal.signal(signal.SIGINT, mine)
     try:
         res = CliRunner().invoke(main, ["run", str(tmp_path / "missing"), str(EXAMPLE / "boxes.json"), "-o", str(tmp_path / "out")])
-        assert res.exit_code != 0 and signal.getsignal(signal.SIGTERM) is mine
+        assert res.exit_code != 0 and signal.getsignal(signal.SIGTERM) is mine and signal.getsignal(signal.SIGINT) is mine
     finally:
         signal.signal(signal.SIGTERM, before)
+        signal.signal(signal.SIGINT, before_int)
+
+
+@pytest.mark.parametrize("sig, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_whose_exception_python_dropped_still_ends_the_run_with_nothing_written(tmp_path, monkeypatch, sig, code):
+    """Python drops an exception raised inside some callbacks ("Exception ignored in ..."): a SIGINT that landed in
+    importlib's module-lock cleanup let a run write its output and exit 0. The handlers record the signal, and the
+    run ends with its code before anything is written."""
+    import prago_cli.api
+
+    monkeypatch.setattr(prago_cli.api, "run", lambda *a, **k: _swallowed(sig))
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["run", str(EXAMPLE / "images"), str(EXAMPLE / "boxes.json"), "-o", str(out), "-q",
+                                    "--camera-model", "PINHOLE", "--camera-params", "535.4,539.2,320.1,247.6"])
+    assert res.exit_code == code, res.output
+    assert "interrupted" in res.output and not out.exists()
+
+
+def _swallowed(sig: str):
+    """The signal delivered to this process and its exception dropped, as Python does inside a callback; then the
+    "run" returns as if it had finished (no result: the CLI must stop before it would use it)."""
+    import os
+    import signal
+
+    try:
+        os.kill(os.getpid(), getattr(signal, sig))
+        for _ in range(1000):  # the handler runs between bytecodes of the main thread
+            pass
+    except BaseException:  # noqa: BLE001
+        pass
+    return None

@@ -76,28 +76,53 @@ class Terminated(BaseException):
     """SIGTERM, raised in the main thread like ``KeyboardInterrupt`` for SIGINT (see :func:`handle_signals`)."""
 
 
-def handle_signals():
+_RECEIVED: list[int] = []  # the signals handle_signals' handlers saw since fresh=True
+
+
+def handle_signals(fresh: bool = False) -> dict:
     """SIGTERM ends the command as Ctrl-C does: unwinding (temporary output removed, the networks' worker
-    stopped) to one line and exit code 143 (:func:`interrupted`). Returns the handler it replaced, for
-    :func:`restore_signals` when the command ends (a caller that runs the command in its own process, a test or
-    a script through click, gets its own handler back).
+    stopped) to one line and exit code 143 (:func:`interrupted`); SIGINT raises ``KeyboardInterrupt`` as
+    Python's own handler does. Both handlers also record the signal, for :func:`raise_if_signalled`. Returns the
+    handlers it replaced, for :func:`restore_signals` when the command ends (a caller that runs the command in its
+    own process, a test or a script through click, gets its own handlers back). ``fresh``: forget the signals
+    recorded before.
 
     Call it again once pycolmap is imported: its glog installs a C-level SIGTERM handler at import that prints
     a stack trace and kills the process (measured: exit -15 and 40 lines of trace)."""
     import signal
 
+    if fresh:
+        _RECEIVED.clear()
+
     def _terminate(signum, frame):
+        _RECEIVED.append(signum)
         raise Terminated()
 
-    return signal.signal(signal.SIGTERM, _terminate)
+    def _interrupt(signum, frame):
+        _RECEIVED.append(signum)
+        raise KeyboardInterrupt()
+
+    return {signal.SIGTERM: signal.signal(signal.SIGTERM, _terminate), signal.SIGINT: signal.signal(signal.SIGINT, _interrupt)}
 
 
-def restore_signals(previous) -> None:
-    """Put back the SIGTERM handler that :func:`handle_signals` replaced (the default where it was not set from
+def raise_if_signalled() -> None:
+    """Raise :class:`Terminated` or ``KeyboardInterrupt`` for a signal that arrived and whose exception did not
+    unwind the command. Python drops an exception raised inside some callbacks: a SIGINT that landed in importlib's
+    module-lock cleanup printed "Exception ignored in ..." and the run went on to write its output and exit 0
+    (seen in CI, on a loaded machine, with a SIGINT 0.8 s after the start)."""
+    import signal
+
+    if _RECEIVED:
+        raise Terminated() if _RECEIVED[-1] == signal.SIGTERM else KeyboardInterrupt()
+
+
+def restore_signals(previous: dict) -> None:
+    """Put back the handlers that :func:`handle_signals` replaced (the default where one was not set from
     Python)."""
     import signal
 
-    signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+    for signum, handler in previous.items():
+        signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
 
 
 def interrupted(err: BaseException) -> NoReturn:
@@ -196,6 +221,7 @@ class ProgressUI:
             self.progress.__exit__(*exc)
 
     def __call__(self, stage: str, done: int, total: int) -> None:
+        raise_if_signalled()  # a signal whose exception Python dropped ends the run at the next step, not at its end
         if self.progress is None:
             return
         if stage not in self.tasks:

@@ -19,7 +19,8 @@ import click
 
 from prago_cli import __version__
 from prago_cli.cli._common import (CONTEXT_SETTINGS, ProgressUI, Terminated, console, defer_signals, echo_stdout, fail, handle_signals, restore_signals,
-                                   interrupted, release_signals, require_plotting, silence_colmap, single_thread_blas)
+                                   interrupted, raise_if_signalled, release_signals, require_plotting, silence_colmap,
+                                   single_thread_blas)
 
 ALL_TRUSTED_FROM = 0.99  # the run summary names no least-trusted images when every confidence is at least this
 
@@ -88,7 +89,7 @@ def main() -> None:
 def run_cmd(images: Path, boxes: Path, output: Path, database, output_format, config_path, overrides, overwrite, as_json, plot, verbose, quiet,
             **options) -> None:
     """Reconstruct IMAGES (a folder) with the objectness boxes in BOXES (prago-boxes/1 or COCO JSON)."""
-    previous = handle_signals()
+    previous = handle_signals(fresh=True)
     try:
         _run_cmd(images, boxes, output, database, output_format, config_path, overrides, overwrite, as_json, plot, verbose, quiet, options)
     finally:
@@ -215,6 +216,7 @@ def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose
     out = console()
     with ProgressUI(not quiet and sys.stderr.isatty(), remaining=True) as progress:  # per stage: counts, time, time left
         done = run(images, boxes, cfg, progress=progress, preload=loader)
+    raise_if_signalled()  # a signal whose exception Python dropped still ends the run before anything is written
     done.result.warnings[:0] = list(stale)
     if not quiet:
         for w in done.result.warnings:
