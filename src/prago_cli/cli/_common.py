@@ -76,7 +76,7 @@ class Terminated(BaseException):
     """SIGTERM, raised in the main thread like ``KeyboardInterrupt`` for SIGINT (see :func:`handle_signals`)."""
 
 
-_RECEIVED: list[int] = []  # the signals handle_signals' handlers saw since fresh=True
+_RECEIVED: list[int] = []  # the signals handle_signals' handlers saw (cleared by fresh=True and restore_signals)
 
 
 def handle_signals(fresh: bool = False) -> dict:
@@ -118,9 +118,10 @@ def raise_if_signalled() -> None:
 
 def restore_signals(previous: dict) -> None:
     """Put back the handlers that :func:`handle_signals` replaced (the default where one was not set from
-    Python)."""
+    Python), and forget the signals recorded: a later command in the same process starts clean."""
     import signal
 
+    _RECEIVED.clear()
     for signum, handler in previous.items():
         signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
 

@@ -2,8 +2,8 @@
 
 Round 1 uses a robust (Cauchy, 1 px) loss so that wrong observations do not drag the poses; after
 it the observations that reproject worse than ``final_max_reproj_error_px`` (1.5 px) are removed, and
-round 2 refines with a plain squared loss, after which those worse than ``max_reproj_error_px`` (4 px) go. Intrinsics are refined only where prago had to guess them
-(``refine_intrinsics="auto"``): user-given or EXIF intrinsics stay fixed, as ``colmap mapper`` users
+round 2 refines with a plain squared loss, after which those worse than ``max_reproj_error_px`` (4 px)
+go. Intrinsics are refined only where prago had to guess them (``refine_intrinsics="auto"``): user-given or EXIF intrinsics stay fixed, as ``colmap mapper`` users
 fixing known cameras expect.
 
 Entry point: :func:`bundle_adjust_model`.
@@ -34,9 +34,9 @@ class LossChoice(StrChoice):
 class BundleAdjustConfig:
     enabled: bool = False  # run pycolmap's bundle adjustment on each model (prago run --bundle-adjust)
     refine_intrinsics: IntrinsicsRefinement = IntrinsicsRefinement.AUTO  # auto: refine focal (and k) only where intrinsics were guessed | yes | no
-    rounds: int = 2  # solves per pass: robust (Cauchy) first, then plain; observations filtered after each
+    rounds: int = 2  # solves per pass: robust (Cauchy) first, then final_loss; observations filtered after each
     retriangulation_rounds: int = 1  # re-triangulate all pairs with the adjusted poses, then BA again
-    max_reproj_error_px: float = 4.0  # observations above this are removed between rounds
+    max_reproj_error_px: float = 4.0  # observations above this are removed after each round but the one before the last
     # the last of several rounds: its loss, and the filter before it (the other filters stay at max_reproj_error_px).
     # 1.5 px: the squared loss otherwise follows the residuals between 1 and 4 px that the Cauchy round discounted;
     # on the 8 real_train scenes it took --bundle-adjust's median rotation error down by 7-35 % (templeRing 0.162 ->
