@@ -228,6 +228,41 @@ def test_two_view_tracks_only_where_an_image_needs_them(exact):
     assert all(len(t) >= 3 for t in kept)
 
 
+def test_two_view_tracks_of_a_pair_the_longer_tracks_join_weakly(exact):
+    """short_tracks_below_shared: the two-view tracks of a pair of images that fewer longer tracks join than the
+    threshold are kept (a group of cameras held to the rest by a few dozen points), and no other pair's."""
+    scene, _, tracks, pids, keypoints, normalised, poses = exact
+    thin, joined = [], 0
+    for t in tracks:  # 10 longer tracks join images 0 and 3; each other one that did loses its view in 3, or in 0,
+        if {0, 3} <= set(t[:, 0].tolist()) and len(t) >= 3:  # or is split into a (0, 3) track and the rest
+            cut = joined % 3 if joined >= 10 else None
+            if cut == 0:
+                t = t[t[:, 0] != 3]
+            elif cut == 1:
+                t = t[t[:, 0] != 0]
+            elif cut == 2:
+                two = np.isin(t[:, 0], [0, 3])
+                thin.append(t[two])
+                t = t[~two]
+            joined += 1
+        thin.append(t)
+    long = [t for t in thin if len(t) >= 3]
+    shared = {(a, b): sum({a, b} <= set(t[:, 0].tolist()) for t in long) for a in range(5) for b in range(a + 1, 5)}
+    assert shared[(0, 3)] == 10 and min(v for k, v in shared.items() if k != (0, 3)) >= 20
+    is_03 = lambda t: len(t) == 2 and set(t[:, 0].tolist()) == {0, 3}  # noqa: E731
+    cfg = TriangulationConfig(short_tracks_below_observations=0, short_tracks_below_shared=20)
+    X, kept, _ = triangulate_tracks(thin, scene.cameras, keypoints, normalised, poses, cfg)
+    short = [t for t in kept if len(t) == 2]
+    assert short and all(is_03(t) for t in short)
+    assert len(short) == sum(is_03(t) for t in thin)
+    assert sum(len(t) >= 3 for t in kept) == len(long)
+    # at 10 (the pair shares exactly 10) or off (0), no two-view track is kept
+    for below in (10, 0):
+        cfg = TriangulationConfig(short_tracks_below_observations=0, short_tracks_below_shared=below)
+        X, kept, _ = triangulate_tracks(thin, scene.cameras, keypoints, normalised, poses, cfg)
+        assert all(len(t) >= 3 for t in kept)
+
+
 def test_triangulate_with_noise_reports_reprojection_error():
     rng = np.random.default_rng(17)
     scene = make_scene(rng, n_cams=4, n_points=150)

@@ -38,6 +38,10 @@ class TriangulationConfig:
     # (down to 2) are kept, so that no image of a model is left with too few observations to hold its pose
     # (0: never)
     short_tracks_below_observations: int = 100
+    # ... and the two-view tracks of a pair of images that the longer points join fewer than this many times (0:
+    # never): where a group of cameras hangs on the rest by a few dozen points, the two-view matches are most of
+    # what holds their relative pose, and the averaging used them
+    short_tracks_below_shared: int = 0
     reverify_all_pairs: bool = True  # re-verify putative matches of all pairs with the global poses
     max_epipolar_error_px: float = 2.0  # Sampson distance for re-verified matches
 
@@ -176,7 +180,7 @@ def triangulate_tracks(
     posed = np.zeros(max([len(keypoints)] + [int(t[:, 0].max()) + 1 for t in tracks]), dtype=bool)
     posed[list(cam_from_world)] = True
     pending = [t if posed[t[:, 0]].all() else t[posed[t[:, 0]]] for t in tracks]
-    shortest = 2 if cfg.short_tracks_below_observations > 0 else max(2, cfg.min_track_length)
+    shortest = 2 if cfg.short_tracks_below_observations > 0 or cfg.short_tracks_below_shared > 0 else max(2, cfg.min_track_length)
     for _round in range(4):
         pending = [t for t in pending if len(t) >= shortest]
         if not pending:
@@ -253,9 +257,33 @@ def _enough_views(tracks: list[np.ndarray], num_images: int, cfg: TriangulationC
     an image that those observe fewer than ``short_tracks_below_observations`` times."""
     lengths = np.array([len(t) for t in tracks])
     long = lengths >= cfg.min_track_length
-    if long.all() or cfg.short_tracks_below_observations <= 0:
+    if long.all() or (cfg.short_tracks_below_observations <= 0 and cfg.short_tracks_below_shared <= 0):
         return long
-    image = np.concatenate([t[:, 0] for t in tracks]).astype(np.int64)  # every observation's image
-    track = np.repeat(np.arange(len(tracks)), lengths)  # and its track
-    few = np.bincount(image[long[track]], minlength=num_images) < cfg.short_tracks_below_observations
-    return long | (np.bincount(track, weights=few[image], minlength=len(tracks)) > 0)
+    keep = long.copy()
+    if cfg.short_tracks_below_observations > 0:
+        image = np.concatenate([t[:, 0] for t in tracks]).astype(np.int64)  # every observation's image
+        track = np.repeat(np.arange(len(tracks)), lengths)  # and its track
+        few = np.bincount(image[long[track]], minlength=num_images) < cfg.short_tracks_below_observations
+        keep |= np.bincount(track, weights=few[image], minlength=len(tracks)) > 0
+    if cfg.short_tracks_below_shared > 0:
+        shared = _shared_points(tracks, long, num_images)
+        two = np.flatnonzero(~keep & (lengths == 2))
+        if len(two):
+            ab = np.stack([tracks[k][:, 0] for k in two]).astype(np.int64)  # (S, 2) images of each two-view track
+            keep[two] = shared[ab[:, 0], ab[:, 1]] < cfg.short_tracks_below_shared
+    return keep
+
+
+def _shared_points(tracks: list[np.ndarray], which: np.ndarray, num_images: int) -> np.ndarray:
+    """(num_images, num_images) symmetric counts: how many of the tracks selected by ``which`` (P,) bool observe
+    both images (a track holds at most one keypoint per image)."""
+    flat = np.zeros(num_images * num_images, dtype=np.int64)
+    by_len: dict[int, list[np.ndarray]] = {}
+    for k in np.flatnonzero(which):
+        by_len.setdefault(len(tracks[k]), []).append(tracks[k][:, 0])
+    for L, group in by_len.items():
+        ims = np.stack(group).astype(np.int64)  # (T, L)
+        a, b = np.triu_indices(L, 1)
+        np.add.at(flat, (ims[:, a] * num_images + ims[:, b]).ravel(), 1)
+        np.add.at(flat, (ims[:, b] * num_images + ims[:, a]).ravel(), 1)
+    return flat.reshape(num_images, num_images)
