@@ -8,7 +8,8 @@ establishment does. Each track is triangulated by the multi-view DLT on undistor
 coordinates; observations behind a camera or with a reprojection error above the threshold are
 removed one at a time (worst first) and the point re-triangulated; a point needs a triangulation
 angle of at least ``min_tri_angle_deg`` and ``min_track_length`` observations (3: no two-view tracks), or
-2 through an image that the longer tracks observe fewer than ``short_tracks_below_observations`` times.
+2 through an image that the longer tracks observe fewer than ``short_tracks_below_observations`` times (or, if
+``short_tracks_below_shared`` is set, between two images that fewer longer tracks join).
 
 Entry points: :func:`verify_matches_with_poses`, :func:`build_tracks`, :func:`triangulate_tracks`.
 """
@@ -254,7 +255,8 @@ def triangulate_fixed_tracks(
 
 def _enough_views(tracks: list[np.ndarray], num_images: int, cfg: TriangulationConfig) -> np.ndarray:
     """(P,) bool: the triangulated tracks of ``min_track_length`` observations or more, and the shorter ones through
-    an image that those observe fewer than ``short_tracks_below_observations`` times."""
+    an image that those observe fewer than ``short_tracks_below_observations`` times, or between two images that
+    fewer than ``short_tracks_below_shared`` of those join."""
     lengths = np.array([len(t) for t in tracks])
     long = lengths >= cfg.min_track_length
     if long.all() or (cfg.short_tracks_below_observations <= 0 and cfg.short_tracks_below_shared <= 0):
