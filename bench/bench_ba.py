@@ -13,6 +13,9 @@ Per graph (known intrinsics, the same images for every pipeline), each a fresh p
   ``--BundleAdjustment.refine_focal_length 0 --BundleAdjustment.refine_extra_params 0``, as ``prago run`` prints);
 - ``colmap bundle_adjuster, --clean-tracks``: the same on ``prago run --clean-tracks``'s ``OUT/0`` (prago's poses,
   with the tracks that ``--bundle-adjust`` keeps);
+- ``colmap bundle_adjuster twice`` (and ``, --clean-tracks``): ``colmap bundle_adjuster`` again on the first run's
+  output. From a start degrees off, one run ends before its optimum (Ceres' Jacobi scaling is that of the start:
+  dinoRing w040's cost still falls by 0.1 % at the 1,000th iteration); a second run from there converges in about 30;
 - ``GLOMAP + BA``: pycolmap's ``extract_features`` + ``match_exhaustive`` + ``global_mapping`` with its bundle
   adjustment and retriangulation (``_glomap_process.py --ba``); its adjustment refines the given focal lengths, as
   pycolmap's defaults do;
@@ -51,8 +54,8 @@ from bench_vs_glomap import glomap_process, prago_process  # noqa: E402
 
 from prago_cli.evaluation import evaluate_model_dir, find_models  # noqa: E402
 
-PIPELINES = ("prago init", "prago --bundle-adjust", "colmap bundle_adjuster", "colmap bundle_adjuster, --clean-tracks", "GLOMAP + BA",
-             "GLOMAP + BA, intrinsics fixed")
+PIPELINES = ("prago init", "prago --bundle-adjust", "colmap bundle_adjuster", "colmap bundle_adjuster, --clean-tracks",
+             "colmap bundle_adjuster twice", "colmap bundle_adjuster twice, --clean-tracks", "GLOMAP + BA", "GLOMAP + BA, intrinsics fixed")
 
 
 def glomap_fixed_intrinsics(database: Path, images: Path, out: Path) -> bool:
@@ -126,6 +129,8 @@ def run_graph(images: Path, boxes: Path, gt: Path, names: list[str], model: str,
     out["colmap bundle_adjuster"] = colmap_ba("init", "colmap_ba")
     prago("clean", ["--clean-tracks"])
     out["colmap bundle_adjuster, --clean-tracks"] = colmap_ba("clean", "colmap_ba_clean")
+    out["colmap bundle_adjuster twice"] = colmap_ba("colmap_ba", "colmap_ba2")
+    out["colmap bundle_adjuster twice, --clean-tracks"] = colmap_ba("colmap_ba_clean", "colmap_ba_clean2")
     done = reuse and (work / "glomap" / "sparse").is_dir()
     g = {} if done else glomap_process(images, work / "glomap", model, params, ba=True)
     out["GLOMAP + BA"] = score(gt, work / "glomap" / "sparse", names) if "error" not in g else {"registered": 0.0}
@@ -177,6 +182,9 @@ def summarise(name: str, rows: list[dict]) -> dict:
         s["colmap_vs_ba_rot"] = None if c is None else c / s["prago --bundle-adjust|rot_deg"]
         c = s["colmap bundle_adjuster, --clean-tracks|rot_deg"]
         s["colmap_clean_vs_ba_rot"] = None if c is None else c / s["prago --bundle-adjust|rot_deg"]
+        for key, p in (("colmap2_vs_ba_rot", "colmap bundle_adjuster twice"), ("colmap2_clean_vs_ba_rot", "colmap bundle_adjuster twice, --clean-tracks")):
+            c = s[p + "|rot_deg"]
+            s[key] = None if c is None else c / s["prago --bundle-adjust|rot_deg"]
         s["ba_worse"] = sum(1 for r in both if r["prago --bundle-adjust"]["rot_deg"] > r["prago init"]["rot_deg"])
     return s
 
@@ -191,13 +199,15 @@ def print_tables(summaries: list[dict]) -> None:
                   f"| {f(s[p + '|track_length'], 2)} | {f(s[p + '|observations'], 0)} | {f(s[p + '|reproj_px'], 3)} |")
     print()
     print("| set | prago --bundle-adjust / GLOMAP + BA: rotation | centre | the same against GLOMAP with intrinsics fixed: rotation "
-          "| centre | colmap bundle_adjuster / --bundle-adjust: rotation | the same from --clean-tracks | --bundle-adjust worse than its start |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| centre | colmap bundle_adjuster / --bundle-adjust: rotation | the same from --clean-tracks | colmap bundle_adjuster twice / "
+          "--bundle-adjust | the same from --clean-tracks | --bundle-adjust worse than its start |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for s in summaries:
         if s["both_register"]:
             print(f"| {s['set']} | {f(s['ratio_rot'], 2)}x | {f(s['ratio_pos'], 2)}x | {f(s.get('ratio_rot_fixed'), 2)}x "
                   f"| {f(s.get('ratio_pos_fixed'), 2)}x | {f(s['colmap_vs_ba_rot'], 2)}x "
-                  f"| {f(s.get('colmap_clean_vs_ba_rot'), 2)}x | {s['ba_worse']} of {s['both_register']} |")
+                  f"| {f(s.get('colmap_clean_vs_ba_rot'), 2)}x | {f(s.get('colmap2_vs_ba_rot'), 2)}x "
+                  f"| {f(s.get('colmap2_clean_vs_ba_rot'), 2)}x | {s['ba_worse']} of {s['both_register']} |")
 
 
 def ba_from_ground_truth(set_name: str, args) -> list[tuple[str, float, float]]:

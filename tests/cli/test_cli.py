@@ -123,6 +123,32 @@ def test_colmap_bundle_adjuster_converges(example_run, tmp_path):
     assert pycolmap.Reconstruction(str(ba)).num_reg_images() == 8
 
 
+@pytest.mark.skipif(shutil.which("colmap") is None, reason="colmap binary not installed")
+def test_the_printed_colmap_line_after_clean_tracks_reaches_what_bundle_adjust_reaches(tmp_path):
+    """``--clean-tracks`` ends with a ``next:`` line that runs ``colmap bundle_adjuster`` twice; run as printed (in the
+    output's folder), it ends at ``--bundle-adjust``'s poses."""
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", tmp_path / "clean", *INTRINSICS, "--clean-tracks"])
+    assert res.exit_code == 0, res.stderr
+    (line,) = [l for l in (res.stdout + res.stderr).splitlines() if l.startswith("next: ")]
+    assert line.count("colmap bundle_adjuster") == 2 and line.count("--BundleAdjustment.refine_focal_length 0") == 2
+    proc = subprocess.run(line[len("next: "):], shell=True, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    res = invoke(["run", EXAMPLE / "images", EXAMPLE / "boxes.json", "-o", tmp_path / "ba", *INTRINSICS, "--bundle-adjust", "-q"])
+    assert res.exit_code == 0, res.stderr
+    colmap_rec = pycolmap.Reconstruction(str(tmp_path / "clean_ba"))
+    ba_rec = pycolmap.Reconstruction(str(tmp_path / "ba" / "0"))
+    start = pycolmap.Reconstruction(str(tmp_path / "clean" / "0"))
+
+    def centres(rec):
+        return {im.name: np.asarray(im.projection_center()) for im in rec.images.values()}
+
+    c, b, s = centres(colmap_rec), centres(ba_rec), centres(start)
+    assert sorted(c) == sorted(b)
+    gap = max(np.linalg.norm(c[n] - b[n]) for n in c)
+    moved = max(np.linalg.norm(s[n] - b[n]) for n in c)
+    assert gap < 1e-3 * moved  # the same optimum, far closer than the start
+
+
 def test_run_is_deterministic(example_run, tmp_path):
     out, _ = example_run
     again = tmp_path / "again"

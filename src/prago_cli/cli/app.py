@@ -229,13 +229,13 @@ def _run(images, boxes, output, cfg, database, output_format, overwrite, verbose
 
             plot_run(done.result, plot)
         if not quiet:
-            _render_run(out, done.result, done.summary, output, verbose)
+            _render_run(out, done.result, done.summary, output, verbose, cfg.bundle_adjust.clean_tracks)
     finally:
         release_signals(deferred)
     return done.summary
 
 
-def _render_run(console, result, summary: dict, output: Path, verbose: int) -> None:
+def _render_run(console, result, summary: dict, output: Path, verbose: int, clean_tracks: bool = False) -> None:
     from rich.markup import escape
     from rich.table import Table
 
@@ -286,7 +286,18 @@ def _render_run(console, result, summary: dict, output: Path, verbose: int) -> N
     if summary["models"]:
         known = all(result.cameras[k].known for k in result.models[0].image_ids)
         fix = " --BundleAdjustment.refine_focal_length 0 --BundleAdjustment.refine_extra_params 0" if known else ""
-        console.print(f"next: mkdir -p {output}_ba && colmap bundle_adjuster --input_path {output}/0 --output_path {output}_ba{fix}", soft_wrap=True, markup=False)
+        console.print(next_command(output, fix, clean_tracks), soft_wrap=True, markup=False)
+
+
+def next_command(output: Path, fix: str, clean_tracks: bool) -> str:
+    """The ``colmap bundle_adjuster`` line the run summary ends with. From ``--clean-tracks``' model it runs twice, the
+    second from the first's output: from a start degrees off one run stops short of its optimum (Ceres scales the
+    problem at its start; dinoRing w040 still gains at the 1,000th iteration), and the second reaches what
+    ``--bundle-adjust`` reaches (docs/benchmarks.md, "colmap bundle_adjuster twice")."""
+    if not clean_tracks:
+        return f"next: mkdir -p {output}_ba && colmap bundle_adjuster --input_path {output}/0 --output_path {output}_ba{fix}"
+    return (f"next: mkdir -p {output}_ba1 {output}_ba && colmap bundle_adjuster --input_path {output}/0 --output_path {output}_ba1{fix}"
+            f" && colmap bundle_adjuster --input_path {output}_ba1 --output_path {output}_ba{fix}")
 
 
 @main.command("eval", context_settings=CONTEXT_SETTINGS)
