@@ -740,7 +740,8 @@ def _reregister(m: ModelResult, images: list[ImageInfo], cameras: list[CameraSpe
 def _clean_tracks(models: list[ModelResult], images: list[ImageInfo], ev: Evidence, cfg: RunConfig) -> list[ModelResult]:
     """``--clean-tracks``: each model's own poses with the tracks that ``--bundle-adjust`` ends with (its robust
     round, filters and re-triangulation), their points triangulated again with those poses. ``colmap
-    bundle_adjuster`` from this model reaches what ``--bundle-adjust`` reaches (docs/benchmarks.md)."""
+    bundle_adjuster`` from this model, run twice (the second from the first's output), reaches what ``--bundle-adjust``
+    reaches (docs/benchmarks.md)."""
     from prago_cli.stages.triangulation import triangulate_fixed_tracks
 
     adjusted, _ = _bundle_adjust(models, images, ev, cfg)

@@ -73,7 +73,7 @@ def main() -> None:
 @click.option("--bundle-adjust", is_flag=True, help="Refine each model with pycolmap's bundle adjustment before writing it.")
 @click.option("--clean-tracks", is_flag=True,
               help="Write prago's own poses with the tracks that --bundle-adjust keeps (it runs the adjustment to choose them), "
-                   "so that colmap bundle_adjuster from them reaches what --bundle-adjust reaches.")
+                   "so that colmap bundle_adjuster from them, run twice as the printed next: line does, reaches what --bundle-adjust reaches.")
 @click.option("--database", type=click.Path(path_type=Path), default=None, help="Also write a COLMAP database (keypoints, matches, two-view geometries) here.")
 @click.option("--output-format", type=click.Choice(["bin", "txt"]), default="bin", show_default=True, help="COLMAP model format.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed: runs with the same inputs and seed give the same output.")

@@ -50,8 +50,8 @@ class BundleAdjustConfig:
     max_iterations: int = 500
     function_tolerance: float = 1e-8
     # without ``enabled``: run the adjustment only to choose the written tracks, and write prago's own poses with
-    # them (``prago run --clean-tracks``), so that ``colmap bundle_adjuster`` from the initialisation reaches what
-    # ``--bundle-adjust`` reaches (a squared loss on tracks a robust first round has not screened ends elsewhere)
+    # them (``prago run --clean-tracks``), so that ``colmap bundle_adjuster`` from the initialisation (run twice) reaches
+    # what ``--bundle-adjust`` reaches (a squared loss on tracks a robust first round has not screened ends elsewhere)
     clean_tracks: bool = False
 
     def __post_init__(self) -> None:
