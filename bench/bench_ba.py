@@ -14,8 +14,8 @@ Per graph (known intrinsics, the same images for every pipeline), each a fresh p
 - ``colmap bundle_adjuster, --clean-tracks``: the same on ``prago run --clean-tracks``'s ``OUT/0`` (prago's poses,
   with the tracks that ``--bundle-adjust`` keeps);
 - ``colmap bundle_adjuster twice`` (and ``, --clean-tracks``): ``colmap bundle_adjuster`` again on the first run's
-  output. From a start degrees off, one run ends before its optimum (Ceres' Jacobi scaling is that of the start:
-  dinoRing w040's cost still falls by 0.1 % at the 1,000th iteration); a second run from there converges in about 30;
+  output. From a start degrees off, one run ends before its optimum (Ceres scales the problem at the start: on
+  dinoRing w040, after 1,000 iterations the cost is still 0.4 % above what a second run reaches, in 31 iterations);
 - ``GLOMAP + BA``: pycolmap's ``extract_features`` + ``match_exhaustive`` + ``global_mapping`` with its bundle
   adjustment and retriangulation (``_glomap_process.py --ba``); its adjustment refines the given focal lengths, as
   pycolmap's defaults do;
@@ -178,11 +178,8 @@ def summarise(name: str, rows: list[dict]) -> dict:
         fx = "GLOMAP + BA, intrinsics fixed"
         s["ratio_rot_fixed"] = None if not s[fx + "|rot_deg"] else s["prago --bundle-adjust|rot_deg"] / s[fx + "|rot_deg"]
         s["ratio_pos_fixed"] = None if not s[fx + "|pos"] else s["prago --bundle-adjust|pos"] / s[fx + "|pos"]
-        c = s["colmap bundle_adjuster|rot_deg"]
-        s["colmap_vs_ba_rot"] = None if c is None else c / s["prago --bundle-adjust|rot_deg"]
-        c = s["colmap bundle_adjuster, --clean-tracks|rot_deg"]
-        s["colmap_clean_vs_ba_rot"] = None if c is None else c / s["prago --bundle-adjust|rot_deg"]
-        for key, p in (("colmap2_vs_ba_rot", "colmap bundle_adjuster twice"), ("colmap2_clean_vs_ba_rot", "colmap bundle_adjuster twice, --clean-tracks")):
+        for key, p in (("colmap_vs_ba_rot", "colmap bundle_adjuster"), ("colmap_clean_vs_ba_rot", "colmap bundle_adjuster, --clean-tracks"),
+                       ("colmap2_vs_ba_rot", "colmap bundle_adjuster twice"), ("colmap2_clean_vs_ba_rot", "colmap bundle_adjuster twice, --clean-tracks")):
             c = s[p + "|rot_deg"]
             s[key] = None if c is None else c / s["prago --bundle-adjust|rot_deg"]
         s["ba_worse"] = sum(1 for r in both if r["prago --bundle-adjust"]["rot_deg"] > r["prago init"]["rot_deg"])

@@ -286,18 +286,18 @@ def _render_run(console, result, summary: dict, output: Path, verbose: int, clea
     if summary["models"]:
         known = all(result.cameras[k].known for k in result.models[0].image_ids)
         fix = " --BundleAdjustment.refine_focal_length 0 --BundleAdjustment.refine_extra_params 0" if known else ""
-        console.print(next_command(output, fix, clean_tracks), soft_wrap=True, markup=False)
+        console.print(_next_command(output, fix, clean_tracks), soft_wrap=True, markup=False)
 
 
-def next_command(output: Path, fix: str, clean_tracks: bool) -> str:
+def _next_command(output: Path, fix: str, clean_tracks: bool) -> str:
     """The ``colmap bundle_adjuster`` line the run summary ends with. From ``--clean-tracks``' model it runs twice, the
     second from the first's output: from a start degrees off one run stops short of its optimum (Ceres scales the
-    problem at its start; dinoRing w040 still gains at the 1,000th iteration), and the second reaches what
-    ``--bundle-adjust`` reaches (docs/benchmarks.md, "colmap bundle_adjuster twice")."""
-    if not clean_tracks:
-        return f"next: mkdir -p {output}_ba && colmap bundle_adjuster --input_path {output}/0 --output_path {output}_ba{fix}"
-    return (f"next: mkdir -p {output}_ba1 {output}_ba && colmap bundle_adjuster --input_path {output}/0 --output_path {output}_ba1{fix}"
-            f" && colmap bundle_adjuster --input_path {output}_ba1 --output_path {output}_ba{fix}")
+    problem at its start; on dinoRing w040, after 1,000 iterations the cost is still 0.4 % above what a second run
+    reaches), and the second reaches what ``--bundle-adjust`` reaches (docs/benchmarks.md, "colmap bundle_adjuster
+    twice")."""
+    steps = [(f"{output}/0", f"{output}_ba1"), (f"{output}_ba1", f"{output}_ba")] if clean_tracks else [(f"{output}/0", f"{output}_ba")]
+    runs = " && ".join(f"colmap bundle_adjuster --input_path {src} --output_path {dst}{fix}" for src, dst in steps)
+    return f"next: mkdir -p {' '.join(dst for _, dst in steps)} && {runs}"
 
 
 @main.command("eval", context_settings=CONTEXT_SETTINGS)
